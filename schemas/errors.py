@@ -1,0 +1,31 @@
+"""The project's exception family: errors a user can act on, printed as one line by the CLI."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class HumanEgoError(Exception):
+    """Base class: bad input or a failed precondition, never a bug."""
+
+
+class InvalidRecordingError(HumanEgoError):
+    """A recording (or one of its files) is not what the contract in DESIGN.md 4.1 expects."""
+
+    def __init__(self, file: str | Path, field: str, expected: str) -> None:
+        self.file = str(file)
+        self.field = field
+        self.expected = expected
+        super().__init__(f"{self.file}: {field}: {expected}")
+
+
+class UnknownTaskError(HumanEgoError):
+    """An inbox folder or command names a task that has no task spec."""
+
+
+class NotFoundError(HumanEgoError):
+    """A recording, dataset, run or evaluation id that the registry does not know."""
+
+
+class StageError(HumanEgoError):
+    """A preprocessing stage cannot produce its artefact for this input (reported, not raised past the flow)."""

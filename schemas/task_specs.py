@@ -1,0 +1,80 @@
+"""Task specs: what each task folder name means (DESIGN.md 4.1). Looked up by the inbox subfolder name."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, Field
+
+from schemas.errors import UnknownTaskError
+
+
+class AppearanceHint(BaseModel):
+    """What the default (non-neural) detector looks for: an HSV range (OpenCV units) and a size."""
+
+    hsv_low: tuple[int, int, int]
+    hsv_high: tuple[int, int, int]
+    # Plausible footprint of the object's mask as a fraction of the image area at the sweep
+    # distance: rejects table patches and specks of the same colour.
+    min_area_frac: float = 0.001
+    max_area_frac: float = 0.25
+
+
+class ObjectSpec(BaseModel):
+    name: str
+    prompt: str  # text prompt for a neural detector (Grounding DINO)
+    appearance: AppearanceHint
+    elongated: bool = False  # its long axis is a meaningful orientation (checked in accuracy tests)
+
+
+class TaskSpec(BaseModel):
+    name: str
+    description: str
+    objects: list[ObjectSpec]
+    anchor: str  # the name of the anchor object (the manipulated object; ICT order, 2D trace)
+    arms: list[Literal["left", "right"]]
+    scene: str  # the sim_eval scene of the same name
+    max_episode_s: float = Field(30.0, description="simulated evaluation timeout")
+
+    def object(self, name: str) -> ObjectSpec:
+        return next(o for o in self.objects if o.name == name)
+
+    @property
+    def ordered_objects(self) -> list[ObjectSpec]:
+        """Anchor first, then the other objects in spec order (the ICT entity order)."""
+        return [self.object(self.anchor)] + [o for o in self.objects if o.name != self.anchor]
+
+
+# Appendix D.2, Serve Bread: a croissant and a dinner plate, plate on the left, bread on the right.
+SERVE_BREAD = TaskSpec(
+    name="serve_bread",
+    description="Grasp the croissant from above, carry it over the plate and release it there.",
+    objects=[
+        ObjectSpec(
+            name="croissant",
+            prompt="croissant",
+            appearance=AppearanceHint(hsv_low=(8, 120, 90), hsv_high=(25, 255, 255)),
+            elongated=True,
+        ),
+        ObjectSpec(
+            name="plate",
+            prompt="white dinner plate",
+            appearance=AppearanceHint(
+                hsv_low=(0, 0, 170), hsv_high=(180, 40, 255), max_area_frac=0.4
+            ),
+        ),
+    ],
+    anchor="croissant",
+    arms=["right"],
+    scene="serve_bread",
+)
+
+TASK_SPECS: dict[str, TaskSpec] = {spec.name: spec for spec in (SERVE_BREAD,)}
+
+
+def get_task_spec(name: str) -> TaskSpec:
+    try:
+        return TASK_SPECS[name]
+    except KeyError:
+        known = ", ".join(sorted(TASK_SPECS))
+        raise UnknownTaskError(f"unknown task {name!r}: expected one of {known}") from None
