@@ -1,4 +1,4 @@
-"""Named constants of the data contracts (DESIGN.md 4.2–4.4): landmark indices, token and action layouts."""
+"""Named constants of the data contracts (DESIGN.md 4.2–4.4): landmarks, tokens, actions."""
 
 from __future__ import annotations
 

@@ -28,4 +28,4 @@ class NotFoundError(HumanEgoError):
 
 
 class StageError(HumanEgoError):
-    """A preprocessing stage cannot produce its artefact for this input (reported, not raised past the flow)."""
+    """A stage cannot produce its artefact for this input; the flow reports it and goes on."""

@@ -1,4 +1,4 @@
-"""Task specs: what each task folder name means (DESIGN.md 4.1). Looked up by the inbox subfolder name."""
+"""Task specs: what each inbox task folder means (DESIGN.md 4.1), looked up by name."""
 
 from __future__ import annotations
 
