@@ -1,0 +1,15 @@
+"""Test configuration: fixtures live in tests/fixtures/, one module per area."""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+
+pytest_plugins = [
+    "tests.fixtures.recordings",
+    "tests.fixtures.registry",
+    "tests.fixtures.synthetic",
+    "tests.fixtures.datasets",
+    "tests.fixtures.prefect",
+]
