@@ -1,0 +1,1 @@
+"""Alembic migrations of the run registry, run programmatically by `Registry` on open."""

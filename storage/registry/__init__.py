@@ -1,0 +1,6 @@
+"""The run registry (DESIGN.md 4.6): every recording, dataset, run and evaluation, queryable."""
+
+from storage.registry.db import Registry
+from storage.registry.models import Base, Recording
+
+__all__ = ["Base", "Recording", "Registry"]
