@@ -1,0 +1,140 @@
+"""Run registry: migrations to head, one transaction per write, SQLite and PostgreSQL."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from sqlalchemy import create_engine, inspect, select, text
+from sqlalchemy.exc import IntegrityError
+
+from storage.registry import Recording, Registry
+from storage.registry.db import MIGRATIONS_DIR, alembic_config
+from storage.settings import Settings
+
+
+def _recording(recording_id: str = "a" * 64, **fields: object) -> Recording:
+    values: dict[str, object] = {
+        "task": "serve_bread",
+        "status": "accepted",
+        "kind": "aria",
+        "device": "1WM093701M1276",
+        "frames": 8,
+        "duration_s": 0.35,
+        "error": None,
+        "original_name": "recording",
+        "raw_path": f"/data/raw/{recording_id}/recording.vrs",
+    }
+    return Recording(id=recording_id, **(values | fields))
+
+
+def _head() -> str:
+    from alembic.script import ScriptDirectory
+
+    return ScriptDirectory.from_config(alembic_config()).get_current_head()
+
+
+def test_registry_opens_at_the_newest_migration(registry: Registry) -> None:
+    assert registry.revision() == _head()
+    assert "recordings" in inspect(registry.engine).get_table_names()
+
+
+def test_migration_chain_starts_at_0001_recordings() -> None:
+    from alembic.script import ScriptDirectory
+
+    scripts = ScriptDirectory.from_config(alembic_config())
+    assert scripts.get_revision("0001_recordings").down_revision is None
+    assert (MIGRATIONS_DIR / "versions" / "0001_recordings.py").exists()
+
+
+def test_reopening_a_migrated_database_keeps_its_rows(tmp_path: Path) -> None:
+    url = f"sqlite:///{tmp_path / 'r.db'}"
+    Registry(url).save_recording(_recording())
+    again = Registry(url)
+    assert again.revision() == _head()
+    assert again.recording_ids() == {"a" * 64}
+
+
+def test_saved_recording_reads_back_with_utc_time(registry: Registry) -> None:
+    registry.save_recording(_recording())
+    row = registry.recording("a" * 64)
+    assert row is not None
+    assert (row.task, row.status, row.frames, row.duration_s) == (
+        "serve_bread",
+        "accepted",
+        8,
+        0.35,
+    )
+    assert (
+        row.created_at.utcoffset() is not None and row.created_at.utcoffset().total_seconds() == 0
+    )
+
+
+def test_saving_a_known_id_updates_its_row(registry: Registry) -> None:
+    registry.save_recording(_recording(status="rejected", error="x.csv: tx_world_device: finite"))
+    registry.save_recording(_recording(status="rejected", error="x.csv: ty_world_device: finite"))
+    rows = registry.recordings()
+    assert [(r.status, r.error) for r in rows] == [("rejected", "x.csv: ty_world_device: finite")]
+
+
+def test_recordings_filter_by_task_and_status(registry: Registry) -> None:
+    registry.save_recording(_recording("a" * 64))
+    registry.save_recording(_recording("b" * 64, status="rejected", error="bad"))
+    registry.save_recording(_recording("c" * 64, task="other"))
+    assert {r.id[0] for r in registry.recordings(task="serve_bread")} == {"a", "b"}
+    assert [r.id[0] for r in registry.recordings(status="rejected")] == ["b"]
+
+
+def test_status_outside_accepted_rejected_is_refused(registry: Registry) -> None:
+    with pytest.raises(IntegrityError, match=r"(?i)check"):
+        registry.save_recording(_recording(status="maybe"))
+    assert registry.recording_ids() == set()
+
+
+def test_failed_transaction_writes_nothing(registry: Registry) -> None:
+    with pytest.raises(RuntimeError), registry.transaction() as session:
+        session.add(_recording("a" * 64))
+        session.flush()
+        session.add(_recording("b" * 64))
+        session.flush()
+        raise RuntimeError("killed half-way")
+    assert registry.recording_ids() == set()
+
+
+def test_reader_never_sees_an_uncommitted_write(registry: Registry) -> None:
+    outside = create_engine(registry.url)  # another connection, without our BEGIN IMMEDIATE
+
+    def visible() -> int:
+        with outside.connect() as connection:
+            return connection.execute(text("SELECT count(*) FROM recordings")).scalar_one()
+
+    with registry.transaction() as session:
+        session.add(_recording())
+        session.flush()
+        assert visible() == 0
+    assert visible() == 1
+    outside.dispose()
+
+
+def test_sqlite_registry_runs_in_wal_mode(sqlite_registry: Registry) -> None:
+    with sqlite_registry.engine.connect() as connection:
+        assert connection.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+        assert connection.exec_driver_sql("PRAGMA busy_timeout").scalar() >= 1000
+
+
+def test_default_registry_is_sqlite_in_the_data_dir(data_settings: Settings) -> None:
+    registry = Registry.from_settings(data_settings)
+    assert registry.engine.dialect.name == "sqlite"
+    assert (data_settings.data_dir / "registry.db").exists()
+
+
+def test_database_url_setting_selects_postgresql(
+    postgres_url: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("HUMANEGO_DATABASE_URL", postgres_url.replace("+psycopg", ""))
+    registry = Registry.from_settings(Settings())
+    assert registry.engine.dialect.name == "postgresql"
+    assert registry.engine.dialect.driver == "psycopg"
+    with registry.transaction() as session:
+        assert list(session.scalars(select(Recording))) == []
+    registry.close()
