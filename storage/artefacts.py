@@ -1,0 +1,128 @@
+"""Content-addressed stage artefacts and the Prefect cache policy built on their keys (DESIGN.md 3).
+
+An artefact key is the sha256 of the stage's name and version, its input artefact keys and its
+parameters. Artefacts live under `<data_dir>/artefacts/<stage>/<key>/` and appear there only
+once complete: a stage writes into a hidden temporary folder that is renamed into place. The
+Prefect result record of a stage task lives inside its artefact folder, so a cache hit always
+has its artefact, and deleting an artefact folder makes that stage (and nothing else) rerun.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from prefect.cache_policies import CachePolicy
+from prefect.context import TaskRunContext
+from pydantic import BaseModel
+
+from storage.settings import Settings, get_settings
+
+PREFECT_RECORD = "prefect_result.json"
+
+
+def artefact_key(stage: str, version: str, inputs: Mapping[str, str], params: BaseModel) -> str:
+    """sha256 of the stage, its version, the named input keys and the parameters (sorted JSON)."""
+    payload = {
+        "stage": stage,
+        "version": version,
+        "inputs": dict(sorted(inputs.items())),
+        "params": json.loads(params.model_dump_json()),
+    }
+    text = json.dumps(payload, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    """A stage's identity: its name, version and which task arguments hold input artefact keys.
+
+    Bump `version` whenever the stage's code changes what it writes.
+    """
+
+    name: str
+    version: str
+    inputs: tuple[str, ...]
+
+    def key(self, params: BaseModel, **inputs: str) -> str:
+        if set(inputs) != set(self.inputs):
+            raise TypeError(
+                f"stage {self.name}: expected inputs {self.inputs}, got {tuple(inputs)}"
+            )
+        return artefact_key(self.name, self.version, inputs, params)
+
+    @property
+    def cache_policy(self) -> ArtefactCachePolicy:
+        return ArtefactCachePolicy(stage=self)
+
+
+@dataclass
+class ArtefactCachePolicy(CachePolicy):
+    """Prefect cache key = the artefact key (never RUN_ID or the flow run), so hits span runs.
+
+    The task must take `params` (the stage's pydantic parameters) and one `str` argument per
+    name in `stage.inputs`. The key names the record file inside the artefact folder.
+    """
+
+    stage: StageSpec = field(default_factory=lambda: StageSpec("", "", ()))
+
+    def compute_key(
+        self,
+        task_ctx: TaskRunContext,
+        inputs: dict[str, Any],
+        flow_parameters: dict[str, Any],
+        **kwargs: Any,
+    ) -> str:
+        key = self.stage.key(inputs["params"], **{name: inputs[name] for name in self.stage.inputs})
+        return f"{self.stage.name}/{key}/{PREFECT_RECORD}"
+
+
+class ArtefactStore:
+    """`<root>/<stage>/<key>/` folders, written atomically and never modified afterwards."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = Path(root)
+
+    @classmethod
+    def from_settings(cls, settings: Settings | None = None) -> ArtefactStore:
+        return cls((settings or get_settings()).path("artefacts"))
+
+    def path(self, stage: str, key: str) -> Path:
+        return self.root / stage / key
+
+    def exists(self, stage: str, key: str) -> bool:
+        return self.path(stage, key).is_dir()
+
+    @contextmanager
+    def write(self, stage: str, key: str) -> Iterator[Path]:
+        """Yield an empty temporary folder; on success it becomes `path(stage, key)` at once.
+
+        On an exception the temporary folder is removed. When another writer finished the same
+        key first, its (identical, content-addressed) artefact is kept and ours is dropped.
+        """
+        final = self.path(stage, key)
+        final.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{key[:16]}.", suffix=".tmp", dir=final.parent))
+        try:
+            yield tmp
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        try:
+            os.rename(tmp, final)
+        except OSError:
+            if not final.is_dir():
+                raise
+            shutil.rmtree(tmp, ignore_errors=True)
+
+    def bind(self, task: Any) -> Any:
+        """The Prefect task with its result records stored in this store (beside the artefacts)."""
+        return task.with_options(result_storage=self.root, persist_result=True)
