@@ -1,0 +1,110 @@
+"""Kinematic grasp latching (paper section 3.3, section 3.5 / appendix G.1): the ONE latching rule.
+
+From grasp onset t0 the grasped object follows the gripper,
+`T_obj(t) = T_hand(t) inv(T_hand(t0)) T_obj(t0)`; on release it stays where it was put.
+The same `Latch` serves dataset building (`latch_objects` over a whole episode) and the robot
+control loop (`Latch.update` once per cycle), so there is one rule.
+
+Rule details (ours where the paper is silent):
+- Onset is the first frame at which a hand is valid and closed after a frame at which it was not.
+  At onset the hand takes the nearest object (gripper position to object position, the anchor
+  included) within `radius_m` that the other hand does not hold; no object is near: nothing
+  latched until the next onset. Closing far from objects and sweeping into one latches nothing.
+- Release: the hand opens or is lost (not valid); the object keeps its last pose.
+- Both hands reaching onset in the same frame: the left hand (index 0) chooses first.
+All poses are in one frame of the caller's choice (world, REF or the robot base); the rule is
+equivariant under any rigid change of that frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, Field
+
+from schemas.errors import StageError
+from schemas.geometry import invert_T
+
+LATCHING_VERSION = "1"
+NO_HOLDER = -1
+
+
+class LatchParams(BaseModel, frozen=True):
+    """Latching parameters (section 3.3 names the rule, not the radius; ours)."""
+
+    radius_m: float = Field(0.08, gt=0)  # grasp-onset search radius around the gripper
+
+
+@dataclass(frozen=True)
+class LatchResult:
+    """Object poses with latching applied and who holds each object per frame."""
+
+    T_ref_objects: np.ndarray  # (N, M, 4, 4)
+    holder: np.ndarray  # (N, M) int8: -1 nobody, 0 left hand, 1 right hand
+
+
+class Latch:
+    """Stateful latching over a stream of gripper states; `update` once per frame or cycle."""
+
+    def __init__(self, T_ref_objects_initial: np.ndarray, params: LatchParams | None = None):
+        T0 = np.asarray(T_ref_objects_initial, dtype=np.float64)
+        if T0.ndim != 3 or T0.shape[1:] != (4, 4) or not np.all(np.isfinite(T0)):
+            raise StageError(f"latching: initial object poses {T0.shape}, expected finite (M,4,4)")
+        self.params = params or LatchParams()
+        self.T_ref_objects = T0.copy()  # (M, 4, 4) current object poses
+        self.holder = np.full(len(T0), NO_HOLDER, dtype=np.int8)  # (M,)
+        self._held = [NO_HOLDER, NO_HOLDER]  # object index held by each hand
+        self._T_ee_obj = [np.eye(4), np.eye(4)]  # inv(T_hand(t0)) T_obj(t0) per hand
+        self._was_closed = np.zeros(2, dtype=bool)
+
+    def _nearest_free_object(self, p_ee: np.ndarray) -> int:
+        free = self.holder == NO_HOLDER
+        d = np.linalg.norm(self.T_ref_objects[:, :3, 3] - p_ee, axis=-1)
+        d[~free] = np.inf
+        if len(d) == 0 or d.min() > self.params.radius_m:
+            return NO_HOLDER
+        return int(np.argmin(d))
+
+    def update(self, T_ref_ee: np.ndarray, closed: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        """One step: gripper poses (2, 4, 4), closed (2,), valid (2,) -> object poses (M, 4, 4)."""
+        closing = np.asarray(closed, dtype=bool) & np.asarray(valid, dtype=bool)
+        for h in range(2):
+            held = self._held[h]
+            if held != NO_HOLDER and not closing[h]:  # release: the object stays put
+                self.holder[held] = NO_HOLDER
+                self._held[h] = NO_HOLDER
+            elif held == NO_HOLDER and closing[h] and not self._was_closed[h]:  # grasp onset
+                obj = self._nearest_free_object(T_ref_ee[h, :3, 3])
+                if obj != NO_HOLDER:
+                    self._held[h] = obj
+                    self.holder[obj] = h
+                    self._T_ee_obj[h] = invert_T(T_ref_ee[h]) @ self.T_ref_objects[obj]
+            if self._held[h] != NO_HOLDER:
+                self.T_ref_objects[self._held[h]] = T_ref_ee[h] @ self._T_ee_obj[h]
+        self._was_closed = closing
+        return self.T_ref_objects.copy()
+
+
+def latch_objects(
+    T_ref_ee: np.ndarray,
+    closed: np.ndarray,
+    hand_valid: np.ndarray,
+    T_ref_objects_initial: np.ndarray,
+    params: LatchParams | None = None,
+) -> LatchResult:
+    """Latching over an episode: (N, 2, 4, 4) grippers, (N, 2) closed / valid, (M, 4, 4) objects."""
+    T_ref_ee = np.asarray(T_ref_ee, dtype=np.float64)
+    n = len(T_ref_ee)
+    if T_ref_ee.shape != (n, 2, 4, 4) or np.shape(closed) != (n, 2):
+        raise StageError(
+            f"latching: T_ref_ee {T_ref_ee.shape} and closed {np.shape(closed)},"
+            f" expected (N, 2, 4, 4) and (N, 2)"
+        )
+    latch = Latch(T_ref_objects_initial, params)
+    T_objects = np.empty((n, *latch.T_ref_objects.shape))
+    holder = np.empty((n, len(latch.holder)), dtype=np.int8)
+    for t in range(n):
+        T_objects[t] = latch.update(T_ref_ee[t], closed[t], hand_valid[t])
+        holder[t] = latch.holder
+    return LatchResult(T_ref_objects=T_objects, holder=holder)
