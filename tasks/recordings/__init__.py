@@ -1,0 +1,45 @@
+"""Recording readers (DESIGN.md 4.1): Aria VRS + MPS uploads and frames recordings."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from schemas.errors import InvalidRecordingError
+from schemas.recording import Recording
+from tasks.recordings.aria import AriaRecording, mps_folder_for
+from tasks.recordings.frames import RECORDING_JSON, FramesRecording
+
+_LAYOUTS = (
+    "a <name>.vrs file beside mps_<name>_vrs/, a folder holding that pair, "
+    f"or a frames-recording folder with {RECORDING_JSON}"
+)
+
+
+def aria_vrs_path(path: Path) -> Path | None:
+    """The VRS file an Aria upload path stands for (the file, its MPS folder, or their folder)."""
+    if path.suffix == ".vrs":
+        return path
+    name = path.name
+    if path.is_dir() and name.startswith("mps_") and name.endswith("_vrs"):
+        return path.parent / f"{name[4:-4]}.vrs"
+    if path.is_dir() and not (path / RECORDING_JSON).exists():
+        vrs_files = sorted(path.glob("*.vrs"))
+        if len(vrs_files) == 1:
+            return vrs_files[0]
+    return None
+
+
+def open_recording(path: Path) -> Recording:
+    """Open any supported recording; raises InvalidRecordingError naming what is wrong."""
+    path = Path(path)
+    if not path.exists():
+        raise InvalidRecordingError(path, "path", f"an existing recording: {_LAYOUTS}")
+    if path.is_dir() and (path / RECORDING_JSON).exists():
+        return FramesRecording(path)
+    vrs_path = aria_vrs_path(path)
+    if vrs_path is None:
+        raise InvalidRecordingError(path, "layout", _LAYOUTS)
+    return AriaRecording(vrs_path, mps_folder_for(vrs_path))
+
+
+__all__ = ["AriaRecording", "FramesRecording", "aria_vrs_path", "open_recording"]
