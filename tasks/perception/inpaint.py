@@ -1,0 +1,210 @@
+"""Inpainting backends (DESIGN.md 6): fill the masked arm pixels of a frame (paper 3.2).
+
+The paper uses LaMa; the defaults here run on CPU with OpenCV and NumPy:
+- `OpenCVInpainter`: Telea inpainting, computed at a reduced scale inside large holes so that
+  a whole-arm mask stays within the per-frame budget (DESIGN.md 8).
+- `PlateInpainter`: the camera saw the table without the hand during the scene sweep, so a
+  hand-free reference frame (a "background plate") is warped into the current view with the
+  homography of the table plane; pixels no plate can fill fall back to OpenCV. Points off the
+  plane (objects) are misplaced by parallax, and an object that has moved since the plate was
+  taken leaves a ghost; exclude such pixels through `BackgroundPlate.valid`.
+A LaMa backend (ONNX, weights from a configured local path) fits the same `Inpainter`
+protocol and ignores the camera view.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal, Protocol
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, Field
+
+from schemas.errors import StageError
+from schemas.geometry import invert_T, rotation_angle
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class CameraView:
+    """Where a pinhole image was taken: intrinsics K (3, 3) and pose T_world_cam (4, 4)."""
+
+    K: np.ndarray
+    T_world_cam: np.ndarray
+
+
+class Inpainter(Protocol):
+    def inpaint(self, image: np.ndarray, mask: np.ndarray, view: CameraView) -> np.ndarray:
+        """A copy of `image` (H, W, 3) uint8 with the pixels where `mask` (H, W) bool is True
+        replaced by background; pixels outside the mask are unchanged. Backends that do not
+        use geometry ignore `view`."""
+        ...
+
+
+class InpaintParams(BaseModel):
+    """Which backend fills the arm, and its settings; part of the visual stage's key."""
+
+    backend: Literal["opencv", "plate"] = "plate"
+    method: Literal["telea", "ns"] = "telea"
+    radius_px: int = Field(3, ge=1)  # OpenCV's neighbourhood radius
+    # Holes wider than this (pixels, half-width) are inpainted at half resolution: Telea's
+    # cost grows with the hole area and its fill is smooth there anyway.
+    coarse_above_px: int = Field(6, ge=1)
+    max_plates: int = Field(3, ge=1)  # plates tried per frame, nearest viewpoint first
+    plate_near_m: float = Field(0.05, gt=0)
+
+
+class OpenCVInpainter:
+    """cv2.inpaint at the image's resolution near the hole border, half resolution inside."""
+
+    def __init__(self, params: InpaintParams) -> None:
+        self.flags = cv2.INPAINT_TELEA if params.method == "telea" else cv2.INPAINT_NS
+        self.radius = params.radius_px
+        self.coarse_above_px = params.coarse_above_px
+
+    def inpaint(self, image: np.ndarray, mask: np.ndarray, view: CameraView) -> np.ndarray:
+        mask_u8 = mask.astype(np.uint8)
+        if not mask_u8.any():
+            return image.copy()
+        # Distance to the hole border: deep pixels come from a coarse pass, the rim is refined.
+        depth = cv2.distanceTransform(mask_u8, cv2.DIST_L2, 3)
+        if depth.max() <= self.coarse_above_px:
+            return cv2.inpaint(image, mask_u8, self.radius, self.flags)
+        height, width = mask.shape
+        small_size = (width // 2, height // 2)
+        # Area averaging keeps every partly masked coarse pixel in the coarse hole.
+        small_mask = (
+            cv2.resize(mask_u8 * 255, small_size, interpolation=cv2.INTER_AREA) > 0
+        ).astype(np.uint8)
+        small = cv2.inpaint(
+            cv2.resize(image, small_size, interpolation=cv2.INTER_AREA),
+            small_mask,
+            self.radius,
+            self.flags,
+        )
+        coarse = cv2.resize(small, (width, height), interpolation=cv2.INTER_LINEAR)
+        out = image.copy()
+        deep = depth > self.coarse_above_px
+        out[deep] = coarse[deep]
+        return cv2.inpaint(out, (mask_u8 & ~deep).astype(np.uint8), self.radius, self.flags)
+
+
+@dataclass(frozen=True)
+class Plane:
+    """A plane in the world frame: points X with normal_world · X = offset_m."""
+
+    normal_world: np.ndarray
+    offset_m: float
+
+
+@dataclass(frozen=True)
+class BackgroundPlate:
+    """A reference frame: image (H, W, 3) uint8, `valid` (H, W) bool where it shows background
+    (not the hand or arm, not a movable object), and the view it was taken from."""
+
+    image: np.ndarray
+    valid: np.ndarray
+    view: CameraView
+
+
+def horizontal_plane(points_world: np.ndarray, percentile: float = 5.0) -> Plane:
+    """The table as the horizontal plane (MPS world is z-up) under points resting on it.
+
+    `points_world`: (P, 3) triangulated object keypoints; objects sit on the table, so a low
+    percentile of their heights is the table height, robust to a few outliers below it.
+    """
+    z = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)[:, 2]
+    z = z[np.isfinite(z)]
+    if z.size == 0:
+        raise StageError("table plane: no finite object keypoints to place the table under")
+    return Plane(np.array([0.0, 0.0, 1.0]), float(np.percentile(z, percentile)))
+
+
+class PlateInpainter:
+    """Fill the mask from background plates warped by the table-plane homography."""
+
+    def __init__(
+        self,
+        plates: Sequence[BackgroundPlate],
+        plane: Plane,
+        params: InpaintParams,
+        fallback: Inpainter | None = None,
+    ) -> None:
+        self.plates = list(plates)
+        self.plane = plane
+        self.max_plates = params.max_plates
+        self.near_m = params.plate_near_m
+        self.fallback = fallback or OpenCVInpainter(params)
+        if not self.plates:
+            log.warning("no background plates: every pixel falls back to OpenCV inpainting")
+
+    def _nearest_plates(self, view: CameraView) -> list[BackgroundPlate]:
+        """Plates ordered by viewpoint distance: metres apart plus radians between axes."""
+
+        def score(plate: BackgroundPlate) -> float:
+            T_a, T_b = plate.view.T_world_cam, view.T_world_cam
+            return float(
+                np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]) + rotation_angle(T_a[:3, :3], T_b[:3, :3])
+            )
+
+        return sorted(self.plates, key=score)[: self.max_plates]
+
+    def _sample(self, plate: BackgroundPlate, view: CameraView, uv: np.ndarray):
+        """Colours (M, 3) and a validity flag (M,) of the plate at the plane points seen by
+        the current view's pixels `uv` (M, 2)."""
+        T_cam_world = invert_T(view.T_world_cam)
+        n_cam = T_cam_world[:3, :3] @ self.plane.normal_world
+        d_cam = self.plane.offset_m - self.plane.normal_world @ view.T_world_cam[:3, 3]
+        rays = np.linalg.solve(view.K, np.column_stack([uv, np.ones(len(uv))]).T).T
+        denom = rays @ n_cam
+        with np.errstate(divide="ignore", invalid="ignore"):
+            depth = d_cam / denom
+        ok = np.isfinite(depth) & (depth > self.near_m)
+        points_cam = rays * np.where(ok, depth, 1.0)[:, None]
+        T_plate_cam = invert_T(plate.view.T_world_cam) @ view.T_world_cam
+        points_plate = points_cam @ T_plate_cam[:3, :3].T + T_plate_cam[:3, 3]
+        ok &= points_plate[:, 2] > self.near_m
+        proj = points_plate @ plate.view.K.T
+        src = (proj[:, :2] / np.where(ok, proj[:, 2], 1.0)[:, None]).astype(np.float32)
+        src[~ok] = -1e4
+        map_u, map_v = src[None, :, 0], src[None, :, 1]
+        colours = cv2.remap(plate.image, map_u, map_v, cv2.INTER_LINEAR, cv2.BORDER_CONSTANT)
+        valid = cv2.remap(
+            plate.valid.astype(np.uint8), map_u, map_v, cv2.INTER_NEAREST, cv2.BORDER_CONSTANT
+        )
+        return colours[0], ok & (valid[0] > 0)
+
+    def inpaint(self, image: np.ndarray, mask: np.ndarray, view: CameraView) -> np.ndarray:
+        out = image.copy()
+        rows, cols = np.nonzero(mask)
+        todo = np.ones(len(rows), dtype=bool)
+        for plate in self._nearest_plates(view):
+            if not todo.any():
+                break
+            uv = np.column_stack([cols[todo], rows[todo]]).astype(np.float64)
+            colours, ok = self._sample(plate, view, uv)
+            index = np.nonzero(todo)[0][ok]
+            out[rows[index], cols[index]] = colours[ok]
+            todo[index] = False
+        if todo.any():
+            holes = np.zeros(mask.shape, dtype=bool)
+            holes[rows[todo], cols[todo]] = True
+            out = self.fallback.inpaint(out, holes, view)
+        return out
+
+
+def make_inpainter(
+    params: InpaintParams,
+    plates: Sequence[BackgroundPlate] = (),
+    plane: Plane | None = None,
+) -> Inpainter:
+    """The backend that `params.backend` names. "plate" needs the table plane."""
+    if params.backend == "opencv":
+        return OpenCVInpainter(params)
+    if plane is None:
+        raise StageError("inpaint backend 'plate' needs the table plane (none was estimated)")
+    return PlateInpainter(plates, plane, params)
