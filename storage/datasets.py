@@ -26,6 +26,7 @@ import pyarrow as pa
 import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 from pydantic import BaseModel
+from sqlalchemy import select
 
 from schemas.constants import (
     HANDS,
@@ -38,8 +39,10 @@ from schemas.constants import (
     TOKEN_DIM,
 )
 from schemas.dataset import EPISODE_SCHEMA, FRAME_SCHEMA, DatasetInfo, FeatureInfo, check_schema
-from schemas.errors import HumanEgoError
+from schemas.errors import HumanEgoError, NotFoundError
 from storage.artefacts import artefact_key
+from storage.registry import Registry
+from storage.registry.models import Dataset as DatasetRow
 
 DATASET_VERSION = "1"
 
@@ -400,3 +403,40 @@ def open_dataset(path: Path | str) -> Dataset:
     if frames.count_rows() != info.num_frames:
         raise HumanEgoError(f"{path}: frames: expected {info.num_frames} rows per dataset.json")
     return Dataset(path=path, info=info, stats=stats, episodes=episodes, frames=frames)
+
+
+def register_dataset(registry: Registry, dataset: Dataset) -> None:
+    """Insert (or refresh) the registry row of a written dataset, in one transaction."""
+    info = dataset.info
+    row = DatasetRow(
+        id=info.id,
+        task=info.task,
+        path=str(dataset.path.resolve()),
+        episodes=info.num_episodes,
+        frames=info.num_frames,
+        recording_ids=list(info.source_recordings),
+        stage_keys=dict(info.stage_keys),
+        created_at=info.created_at,
+    )
+    with registry.transaction() as session:
+        session.merge(row)
+
+
+def registered_datasets(registry: Registry, task: str | None = None) -> list[DatasetRow]:
+    """Registered datasets, oldest first, optionally of one task."""
+    query = select(DatasetRow).order_by(DatasetRow.created_at, DatasetRow.id)
+    if task is not None:
+        query = query.where(DatasetRow.task == task)
+    with registry.transaction() as session:
+        return list(session.scalars(query))
+
+
+def open_registered_dataset(registry: Registry, dataset_id: str) -> Dataset:
+    """Open a dataset by its registry id (what `humanego train --dataset ID` resolves)."""
+    with registry.transaction() as session:
+        row = session.get(DatasetRow, dataset_id)
+    if row is None:
+        raise NotFoundError(
+            f"dataset {dataset_id!r}: not in the registry (see `humanego datasets`)"
+        )
+    return open_dataset(row.path)

@@ -17,8 +17,16 @@ from schemas.constants import (
     POSE9,
     TOKEN_DIM,
 )
-from schemas.errors import HumanEgoError
-from storage.datasets import DatasetWriter, EpisodeMeta, dataset_id, open_dataset
+from schemas.errors import HumanEgoError, NotFoundError
+from storage.datasets import (
+    DatasetWriter,
+    EpisodeMeta,
+    dataset_id,
+    open_dataset,
+    open_registered_dataset,
+    register_dataset,
+    registered_datasets,
+)
 
 
 def _episode_frames(n: int, rng: np.random.Generator, right_only: bool = True) -> dict:
@@ -154,3 +162,15 @@ def test_dataset_id_is_content_addressed():
     assert dataset_id("serve_bread", keys, Params()) != dataset_id(
         "serve_bread", keys, Params(val_fraction=0.3)
     )
+
+
+def test_registered_dataset_round_trips_through_the_registry(tmp_path, sqlite_registry):
+    path, _ = _write(tmp_path)
+    register_dataset(sqlite_registry, open_dataset(path))
+    register_dataset(sqlite_registry, open_dataset(path))  # idempotent
+    rows = registered_datasets(sqlite_registry, task="serve_bread")
+    assert [r.as_row()["episodes"] for r in rows] == [2]
+    assert rows[0].recording_ids == ["rec0", "rec1"]
+    assert open_registered_dataset(sqlite_registry, "ds-1").info.num_frames == 160
+    with pytest.raises(NotFoundError, match="dataset 'nope': not in the registry"):
+        open_registered_dataset(sqlite_registry, "nope")

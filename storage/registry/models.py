@@ -9,7 +9,7 @@ from __future__ import annotations
 from datetime import UTC, datetime
 from typing import Literal
 
-from sqlalchemy import CheckConstraint, DateTime, Dialect, String, Text
+from sqlalchemy import JSON, CheckConstraint, DateTime, Dialect, String, Text
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 from sqlalchemy.types import TypeDecorator
 
@@ -73,5 +73,32 @@ class Recording(Base):
             "error": self.error,
             "original_name": self.original_name,
             "raw_path": self.raw_path,
+            "created_at": self.created_at.isoformat(),
+        }
+
+
+class Dataset(Base):
+    """One built Parquet dataset (DESIGN.md 4.5), content-addressed by its stage keys."""
+
+    __tablename__ = "datasets"
+
+    id: Mapped[str] = mapped_column(String(128), primary_key=True)
+    task: Mapped[str] = mapped_column(String(128), index=True)
+    path: Mapped[str] = mapped_column(Text)
+    episodes: Mapped[int]
+    frames: Mapped[int]
+    recording_ids: Mapped[list[str]] = mapped_column(JSON)
+    stage_keys: Mapped[dict[str, str]] = mapped_column(JSON)  # "<recording>/<stage>" -> key
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utc_now)
+
+    def as_row(self) -> dict[str, object]:
+        """The `humanego datasets` columns plus the recordings it was built from, JSON-ready."""
+        return {
+            "id": self.id,
+            "task": self.task,
+            "path": self.path,
+            "episodes": self.episodes,
+            "frames": self.frames,
+            "recording_ids": list(self.recording_ids),
             "created_at": self.created_at.isoformat(),
         }
