@@ -1,0 +1,130 @@
+"""Artefact keys, atomic artefact writes and the Prefect cache policy built on their keys."""
+
+from __future__ import annotations
+
+import pytest
+from prefect import flow, task
+from pydantic import BaseModel
+
+from storage.artefacts import PREFECT_RECORD, ArtefactStore, StageSpec, artefact_key
+
+
+class Params(BaseModel):
+    window: int = 21
+    order: int = 2
+
+
+UP = StageSpec("up", "1", inputs=("recording_id",))
+DOWN = StageSpec("down", "1", inputs=("up_key",))
+
+
+def test_key_changes_with_params_version_and_inputs_only():
+    base = artefact_key("s", "1", {"a": "k"}, Params())
+    assert base == artefact_key("s", "1", {"a": "k"}, Params(order=2, window=21))
+    assert base != artefact_key("s", "1", {"a": "k"}, Params(window=11))
+    assert base != artefact_key("s", "2", {"a": "k"}, Params())
+    assert base != artefact_key("s", "1", {"a": "k2"}, Params())
+    assert base != artefact_key("s", "1", {"b": "k"}, Params())
+
+
+def test_a_params_change_moves_its_stage_and_later_keys_not_earlier_ones():
+    up = UP.key(Params(), recording_id="rec")
+    down = DOWN.key(Params(), up_key=up)
+    up_changed = UP.key(Params(window=11), recording_id="rec")
+    assert up_changed != up
+    assert DOWN.key(Params(), up_key=up_changed) != down
+    assert DOWN.key(Params(order=3), up_key=up) != down
+    assert UP.key(Params(), recording_id="rec") == up  # the upstream key ignores downstream params
+
+
+def test_stage_key_rejects_missing_inputs():
+    with pytest.raises(TypeError, match="expected inputs"):
+        DOWN.key(Params(), recording_id="rec")
+
+
+def test_write_is_invisible_until_complete(tmp_path):
+    store = ArtefactStore(tmp_path)
+    with store.write("s", "k") as tmp:
+        (tmp / "a.bin").write_bytes(b"x")
+        assert not store.exists("s", "k")
+    assert store.exists("s", "k")
+    assert (store.path("s", "k") / "a.bin").read_bytes() == b"x"
+    assert [p.name for p in (tmp_path / "s").iterdir()] == ["k"]
+
+
+def test_failed_write_leaves_nothing(tmp_path):
+    store = ArtefactStore(tmp_path)
+    with pytest.raises(KeyboardInterrupt), store.write("s", "k") as tmp:
+        (tmp / "half.bin").write_bytes(b"x")
+        raise KeyboardInterrupt
+    assert not store.exists("s", "k")
+    assert list((tmp_path / "s").iterdir()) == []
+
+
+def test_concurrent_writers_of_a_key_keep_the_first_finished(tmp_path):
+    store = ArtefactStore(tmp_path)
+    with store.write("s", "k") as outer:
+        (outer / "who").write_text("first")
+        with store.write("s", "k") as inner:
+            (inner / "who").write_text("second")
+    assert (store.path("s", "k") / "who").read_text() == "second"
+    assert [p.name for p in (tmp_path / "s").iterdir()] == ["k"]
+
+
+calls: list[str] = []
+
+
+@task(cache_policy=UP.cache_policy)
+def up_task(recording_id: str, params: Params) -> str:
+    key = UP.key(params, recording_id=recording_id)
+    calls.append("up")
+    with ArtefactStore.from_settings().write(UP.name, key) as tmp:
+        (tmp / "value").write_text(recording_id)
+    return key
+
+
+@task(cache_policy=DOWN.cache_policy)
+def down_task(up_key: str, params: Params) -> str:
+    key = DOWN.key(params, up_key=up_key)
+    calls.append("down")
+    with ArtefactStore.from_settings().write(DOWN.name, key) as tmp:
+        (tmp / "value").write_text(up_key)
+    return key
+
+
+@flow
+def two_stages(up_params: Params, down_params: Params) -> str:
+    store = ArtefactStore.from_settings()
+    up_key = store.bind(up_task)("rec", up_params)
+    return store.bind(down_task)(up_key, down_params)
+
+
+def test_prefect_cache_spans_runs_and_reruns_only_changed_stages(prefect_harness, data_settings):
+    calls.clear()
+    first = two_stages(Params(), Params())
+    assert calls == ["up", "down"]
+    record = ArtefactStore.from_settings().path("down", first) / PREFECT_RECORD
+    assert record.is_file()  # the Prefect record lives inside its artefact
+
+    assert two_stages(Params(), Params()) == first
+    assert calls == ["up", "down"]  # both cache hits
+
+    two_stages(Params(), Params(order=3))
+    assert calls == ["up", "down", "down"]
+
+    changed = UP.key(Params(window=11), recording_id="rec")
+    two_stages(Params(window=11), Params())
+    assert calls == ["up", "down", "down", "up", "down"]
+    assert ArtefactStore.from_settings().exists("up", changed)
+
+
+def test_deleted_artefact_reruns_its_stage(prefect_harness, data_settings):
+    calls.clear()
+    two_stages(Params(), Params())
+    store = ArtefactStore.from_settings()
+    up_key = UP.key(Params(), recording_id="rec")
+    for path in store.path("up", up_key).iterdir():
+        path.unlink()
+    store.path("up", up_key).rmdir()
+    two_stages(Params(), Params())
+    assert calls == ["up", "down", "up"]  # down stays cached: its inputs' keys are unchanged
