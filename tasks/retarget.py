@@ -21,6 +21,8 @@ Order of operations per hand (appendix E.3, with our reading where it is silent)
    rotation is replaced by SLERP between the frames on either side of the gap.
 6. EMA (alpha 0.15) on the x and y axes, re-orthonormalised by Gram–Schmidt after each update;
    an incoming axis pointing against the running axis is flipped first (sign consistency).
+   By default forward then backward (zero phase, no lag); `ema_zero_phase=False` is the
+   paper's causal EMA.
 7. Position = fingertip midpoint (eq. ee_position); grasp g (eq. grasp), median filter,
    binarisation at `closed_below`, flicker suppression of closed/open runs shorter than
    `min_grasp_run_frames`.
@@ -63,6 +65,9 @@ class RetargetParams(BaseModel, frozen=True):
     savgol_window: int = Field(21, ge=3)  # Savitzky–Golay window (E.3), odd
     savgol_order: int = Field(2, ge=0)  # Savitzky–Golay polynomial order (E.3)
     ema_alpha: float = Field(0.15, gt=0, le=1)  # EMA on the x and y axes (E.3), weight of new
+    # Ours: run the EMA forward then backward. Offline preprocessing need not be causal, and a
+    # causal EMA at 0.15 lags the hand by (1 - a) / a = 5.7 frames (7 deg at 40 deg/s).
+    ema_zero_phase: bool = True
     # Closed and fully-open fingertip distances, "calibrated per user" (eq. grasp); ours.
     d_min_m: float = Field(0.015, ge=0)
     d_max_m: float = Field(0.08, gt=0)
@@ -190,6 +195,8 @@ def _retarget_one_hand(
                 np.arange(ga, gb + 1)
             ).as_matrix()
         R = _ema_axes(R, params.ema_alpha)
+        if params.ema_zero_phase:
+            R = _ema_axes(R[::-1], params.ema_alpha)[::-1]
         T[a : b + 1] = make_T(R, 0.5 * (thumb_tip + index_tip))
         d = np.linalg.norm(thumb_tip - index_tip, axis=-1)
         g_raw = np.clip((d - params.d_min_m) / (params.d_max_m - params.d_min_m), 0.0, 1.0)
