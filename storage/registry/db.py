@@ -127,15 +127,20 @@ class Registry:
         with self.transaction() as session:
             return set(session.scalars(select(Recording.id)))
 
-    def save_recording(self, recording: Recording) -> None:
-        """Insert or update one recording row (a re-ingested rejection updates its reason)."""
-        for attempt in range(2):
-            try:
-                with self.transaction() as session:
-                    session.merge(recording)
-                return
-            except IntegrityError:
-                # Another process inserted the same id between our read and our insert
-                # (PostgreSQL; SQLite serialises writers): the retry updates its row.
-                if attempt:
-                    raise
+    def save_recording(self, recording: Recording) -> bool:
+        """Insert or update one recording row; False (and no write) where that would turn an
+        accepted recording into a rejection (the same content failed under another name)."""
+        try:
+            return self._save_recording(recording)
+        except IntegrityError:
+            # Another process inserted this id between our read and our insert (PostgreSQL;
+            # SQLite serialises writers): the second try sees its row.
+            return self._save_recording(recording)
+
+    def _save_recording(self, recording: Recording) -> bool:
+        with self.transaction() as session:
+            existing = session.get(Recording, recording.id, with_for_update=True)
+            if existing is not None and existing.status == "accepted" != recording.status:
+                return False
+            session.merge(recording)
+        return True

@@ -73,7 +73,7 @@ class Recording(Base):
             "error": self.error,
             "original_name": self.original_name,
             "raw_path": self.raw_path,
-            "created_at": self.created_at.isoformat(),
+            "created_at": None if self.created_at is None else self.created_at.isoformat(),
         }
 
 
@@ -100,5 +100,5 @@ class Dataset(Base):
             "episodes": self.episodes,
             "frames": self.frames,
             "recording_ids": list(self.recording_ids),
-            "created_at": self.created_at.isoformat(),
+            "created_at": None if self.created_at is None else self.created_at.isoformat(),
         }

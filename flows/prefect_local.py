@@ -1,0 +1,27 @@
+"""Run flows from the command line without a Prefect server of one's own.
+
+With no `PREFECT_API_URL` set, Prefect 3 starts a temporary (ephemeral) server for the run; its
+database lives in `<data_dir>/prefect/` (DESIGN.md 5). A set `PREFECT_API_URL` (a server that
+`humanego serve` started) is used as it is. Analytics are off: there is no network here.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+from prefect.settings import (
+    PREFECT_HOME,
+    PREFECT_SERVER_ANALYTICS_ENABLED,
+    temporary_settings,
+)
+
+from storage.settings import Settings
+
+
+@contextmanager
+def local_prefect(settings: Settings) -> Iterator[None]:
+    with temporary_settings(
+        {PREFECT_HOME: settings.path("prefect").resolve(), PREFECT_SERVER_ANALYTICS_ENABLED: False}
+    ):
+        yield
