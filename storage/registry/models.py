@@ -100,5 +100,5 @@ class Dataset(Base):
             "episodes": self.episodes,
             "frames": self.frames,
             "recording_ids": list(self.recording_ids),
-            "created_at": None if self.created_at is None else self.created_at.isoformat(),
+            "created_at": self.created_at.isoformat(),
         }
