@@ -5,9 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 from schemas.errors import InvalidRecordingError
-from schemas.recording import Recording
 from tasks.recordings.aria import AriaRecording, mps_folder_for
 from tasks.recordings.frames import RECORDING_JSON, FramesRecording
+
+AnyRecording = AriaRecording | FramesRecording
 
 _LAYOUTS = (
     "a <name>.vrs file beside mps_<name>_vrs/, a folder holding that pair, "
@@ -26,11 +27,17 @@ def aria_vrs_path(path: Path) -> Path | None:
         vrs_files = sorted(path.glob("*.vrs"))
         if len(vrs_files) == 1:
             return vrs_files[0]
+        mps_dirs = sorted(p for p in path.glob("mps_*_vrs") if p.is_dir())
+        if not vrs_files and len(mps_dirs) == 1:  # the VRS file is missing: say which one
+            return path / f"{mps_dirs[0].name[4:-4]}.vrs"
     return None
 
 
-def open_recording(path: Path) -> Recording:
-    """Open any supported recording; raises InvalidRecordingError naming what is wrong."""
+def open_recording(path: Path) -> AnyRecording:
+    """Open any supported recording (both kinds satisfy `schemas.recording.Recording`).
+
+    Raises InvalidRecordingError naming the file, the field and what was expected.
+    """
     path = Path(path)
     if not path.exists():
         raise InvalidRecordingError(path, "path", f"an existing recording: {_LAYOUTS}")
@@ -42,4 +49,4 @@ def open_recording(path: Path) -> Recording:
     return AriaRecording(vrs_path, mps_folder_for(vrs_path))
 
 
-__all__ = ["AriaRecording", "FramesRecording", "aria_vrs_path", "open_recording"]
+__all__ = ["AnyRecording", "AriaRecording", "FramesRecording", "aria_vrs_path", "open_recording"]

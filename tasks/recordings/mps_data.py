@@ -256,6 +256,7 @@ def interpolate_hands(
 class MpsData:
     """The MPS outputs a recording needs, from an MPS folder (`slam/`, `hand_tracking/`)."""
 
+    folder: Path
     trajectory: Trajectory
     hand_track: HandTrack
 
@@ -267,6 +268,7 @@ class MpsData:
                     mps_dir / name, "file", "present (part of the MPS output layout)"
                 )
         return cls(
+            folder=mps_dir,
             trajectory=read_trajectory(mps_dir / TRAJECTORY_CSV),
             hand_track=read_hand_tracking(mps_dir / HAND_TRACKING_CSV),
         )
