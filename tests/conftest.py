@@ -12,4 +12,5 @@ pytest_plugins = [
     "tests.fixtures.synthetic",
     "tests.fixtures.datasets",
     "tests.fixtures.prefect",
+    "tests.fixtures.visual",
 ]
