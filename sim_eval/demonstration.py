@@ -1,0 +1,436 @@
+"""A scripted human demonstration: head-camera timeline, right-hand motion and object motion.
+
+Everything is a function of time, so the same script is sampled at RGB frame times, at SLAM
+frame times (hand tracking) and at 1 kHz (the closed-loop trajectory). The timeline follows the
+paper: walk in, a 1-2 s scene sweep with the scene static (appendix E.1, a pan or a walk-in),
+standing still while manipulating (E.2's MANIP: head below 0.03 m/s and 0.15 rad/s), and a final
+hold of at least 30 frames (E.2's FINISHED). The Serve Bread script (D.2) grasps the croissant
+from above, lifts, carries it over the plate, places and releases it, and retracts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel
+from scipy.interpolate import PchipInterpolator
+from scipy.spatial.transform import Rotation, Slerp
+
+from schemas.errors import UnknownTaskError
+from schemas.geometry import gram_schmidt, invert_T, make_T
+from sim_eval.human import landmarks_world, opening_for_tip_distance, pinch_frame_local
+from sim_eval.scenes import PLATE_THICKNESS, SceneLayout
+
+PHASES = ("walk_in", "settle", "sweep", "manipulation", "hold")
+# The paper's phase codes (appendix E.2) each timeline phase should be detected as.
+PAPER_MODE = {"walk_in": 1, "settle": 3, "sweep_pan": 2, "sweep_walk": 1, "manipulation": 0,
+              "hold": 4}  # fmt: skip
+
+Range = tuple[float, float]
+
+
+class TimelineParams(BaseModel):
+    """Head-camera timeline (appendix E.1, E.2); each range is sampled per episode."""
+
+    walk_in_s: Range = (2.0, 3.0)
+    walk_in_distance_m: Range = (0.8, 1.3)
+    settle_s: Range = (0.5, 0.8)
+    sweep_s: Range = (1.2, 2.0)  # E.1: about 1-2 s, 30-60 frames
+    sweep_pan_deg: Range = (12.0, 18.0)  # half amplitude of the left-to-right pan
+    sweep_walk_m: Range = (0.18, 0.3)  # the forward walk-in variant of the sweep
+    walk_sweep_probability: float = 0.3
+    hold_s: Range = (1.5, 2.2)  # E.2: FINISHED after >= 30 frames of trailing stop
+    eye_height_above_table_m: Range = (0.58, 0.72)  # leaning over the table
+    stand_distance_m: Range = (0.10, 0.20)  # eye behind the table front edge
+    # Small natural head motion while standing: far below E.2's 0.03 m/s and 0.15 rad/s.
+    head_sway_m: float = 0.002
+    head_sway_deg: float = 0.5
+
+
+class HandParams(BaseModel):
+    """Human variability of the Serve Bread hand motion."""
+
+    speed_scale: Range = (0.8, 1.25)
+    transport_speed_mps: Range = (0.06, 0.09)  # slow enough to stay MANIP (E.2: 0.15 m/s)
+    approach_height_m: Range = (0.08, 0.14)
+    lift_height_m: Range = (0.08, 0.13)
+    approach_via_jitter_m: float = 0.05
+    grasp_yaw_jitter_deg: float = 12.0
+    finger_pitch_deg: Range = (20.0, 40.0)  # fingers lean forward from vertical
+    place_offset_m: float = 0.03  # release point around the plate centre
+    place_yaw_deg: Range = (-25.0, 25.0)
+    squeeze: Range = (0.9, 1.0)  # tip distance at grasp as a fraction of the croissant width
+    tremor_m: float = 0.0006  # 7-11 Hz physiological tremor
+    wander_m: float = 0.0015  # slow drift of the hand while holding a pose
+
+
+class DemoParams(BaseModel):
+    timeline: TimelineParams = TimelineParams()
+    hand: HandParams = HandParams()
+
+
+@dataclass(frozen=True)
+class HeadKey:
+    t: float
+    pos: np.ndarray  # (3,) eye position
+    ypr: np.ndarray  # (3,) yaw (left +), pitch (up +), roll, radians
+
+
+@dataclass(frozen=True)
+class HandKey:
+    t: float
+    T_world_pinch: np.ndarray  # (4, 4)
+    opening: float
+
+
+def _min_jerk(s: np.ndarray) -> np.ndarray:
+    s = np.clip(s, 0.0, 1.0)
+    return s**3 * (10 - 15 * s + 6 * s**2)
+
+
+def _view_rotation(ypr: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) R_world_view with view axes (right, forward, up)."""
+    return Rotation.from_euler("ZXY", np.atleast_2d(ypr)).as_matrix()
+
+
+# The stored RGB camera axes in view coordinates: x = down, y = left, z = forward.
+_R_VIEW_RGB = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [-1.0, 0.0, 0.0]])
+
+
+@dataclass(frozen=True)
+class Demonstration:
+    """One episode's script; query it at any times in seconds from the start."""
+
+    layout: SceneLayout
+    duration_s: float
+    phase_bounds: list[tuple[str, float, float]]  # (phase, start_s, end_s)
+    sweep_kind: str  # "pan" or "walk"
+    head_keys: list[HeadKey]
+    hand_keys: list[HandKey]
+    t_attach_s: float
+    t_detach_s: float
+    T_pinch_object: np.ndarray  # croissant in the pinch frame while held
+    sway: np.ndarray  # (K, 4) head sway sinusoids: amplitude, freq Hz, phase, channel
+    tremor: np.ndarray  # (K, 4) hand tremor sinusoids: amplitude, freq Hz, phase, axis
+    mirror_hand: bool = False
+
+    # --- head ------------------------------------------------------------------------------
+    def T_world_rgb(self, t_s: np.ndarray) -> np.ndarray:
+        """(N, 4, 4) true RGB camera poses (stored-image axes)."""
+        t = np.clip(np.asarray(t_s, dtype=np.float64), 0.0, self.duration_s)
+        kt = np.array([k.t for k in self.head_keys])
+        pos = PchipInterpolator(kt, np.stack([k.pos for k in self.head_keys]))(t)
+        ypr = PchipInterpolator(kt, np.stack([k.ypr for k in self.head_keys]))(t)
+        pos = pos + self._bob(t)
+        for amp, freq, phase, ch in self.sway:
+            wave = amp * np.sin(2 * np.pi * freq * t + phase)
+            if ch < 3:
+                pos[:, int(ch)] += wave
+            else:
+                ypr[:, int(ch) - 3] += wave
+        R = _view_rotation(ypr) @ _R_VIEW_RGB
+        return make_T(R, pos)
+
+    def _bob(self, t: np.ndarray) -> np.ndarray:
+        """Vertical head bob of the steps while walking in (and in a walk-in sweep)."""
+        walking = np.zeros_like(t)
+        for phase, a, b in self.phase_bounds:
+            if phase == "walk_in" or (phase == "sweep" and self.sweep_kind == "walk"):
+                env = np.clip(np.minimum(t - a, b - t) / 0.3, 0.0, 1.0)
+                walking = np.maximum(walking, env * (1.0 if phase == "walk_in" else 0.3))
+        bob = np.zeros((len(t), 3))
+        bob[:, 2] = 0.012 * walking * np.sin(2 * np.pi * 1.8 * t)
+        return bob
+
+    def phase_at(self, t_s: np.ndarray) -> np.ndarray:
+        t = np.asarray(t_s, dtype=np.float64)
+        labels = np.full(len(t), self.phase_bounds[-1][0], dtype=object)
+        for phase, a, b in reversed(self.phase_bounds):
+            labels[(t >= a) & (t < b)] = phase
+        return labels
+
+    # --- hand ------------------------------------------------------------------------------
+    def pinch_pose(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 4, 4) T_world_pinch and (N,) opening of the right hand, with tremor."""
+        t = np.clip(np.asarray(t_s, dtype=np.float64), 0.0, self.duration_s)
+        kt = np.array([k.t for k in self.hand_keys])
+        seg = np.clip(np.searchsorted(kt, t, side="right") - 1, 0, len(kt) - 2)
+        s = _min_jerk((t - kt[seg]) / np.maximum(kt[seg + 1] - kt[seg], 1e-9))
+        P = np.stack([k.T_world_pinch[:3, 3] for k in self.hand_keys])
+        pos = P[seg] + s[:, None] * (P[seg + 1] - P[seg])
+        opening = np.array([k.opening for k in self.hand_keys])
+        op = opening[seg] + s * (opening[seg + 1] - opening[seg])
+        rots = Rotation.from_matrix(np.stack([k.T_world_pinch[:3, :3] for k in self.hand_keys]))
+        R = np.empty((len(t), 3, 3))
+        for j in np.unique(seg):
+            idx = seg == j
+            R[idx] = Slerp([0.0, 1.0], rots[[j, j + 1]])(s[idx]).as_matrix()
+        for amp, freq, phase, axis in self.tremor:
+            pos[:, int(axis)] += amp * np.sin(2 * np.pi * freq * t + phase)
+        return make_T(R, pos), op
+
+    def hand(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Right hand (N, 21, 3) world landmarks, (N, 3) elbow and (N, 3) shoulder positions."""
+        T_pinch, opening = self.pinch_pose(t_s)
+        lm = np.stack(
+            [landmarks_world(T, o, self.mirror_hand) for T, o in zip(T_pinch, opening, strict=True)]
+        )
+        T_head = self.T_world_rgb(t_s)
+        shoulder = shoulder_position(T_head)
+        elbow = np.stack([_elbow(s, w) for s, w in zip(shoulder, lm[:, 5], strict=True)])
+        return lm, elbow, shoulder
+
+    def grasped(self, t_s: np.ndarray) -> np.ndarray:
+        t = np.asarray(t_s, dtype=np.float64)
+        return (t >= self.t_attach_s) & (t < self.t_detach_s)
+
+    # --- objects ---------------------------------------------------------------------------
+    def object_poses(self, t_s: np.ndarray) -> dict[str, np.ndarray]:
+        """(N, 4, 4) T_world_object per object: the croissant rides in the pinch while held."""
+        t = np.asarray(t_s, dtype=np.float64)
+        poses = {o.name: np.repeat(o.T[None], len(t), axis=0) for o in self.layout.objects}
+        held = self.grasped(t)
+        T_pinch, _ = self.pinch_pose(np.where(held, t, self.t_attach_s))
+        carried = T_pinch @ self.T_pinch_object
+        final = self.pinch_pose(np.array([self.t_detach_s]))[0][0] @ self.T_pinch_object
+        poses["croissant"][held] = carried[held]
+        poses["croissant"][t >= self.t_detach_s] = final
+        return poses
+
+
+def shoulder_position(
+    T_world_rgb: np.ndarray, offset: tuple[float, float, float] = (0.19, -0.06, -0.22)
+) -> np.ndarray:
+    """(N, 3) right shoulder: follows the head's yaw only (the torso does not pitch with it)."""
+    forward = T_world_rgb[:, :3, 2].copy()
+    forward[:, 2] = 0.0
+    forward /= np.maximum(np.linalg.norm(forward, axis=-1, keepdims=True), 1e-9)
+    right = np.stack([forward[:, 1], -forward[:, 0], np.zeros(len(forward))], axis=-1)
+    ox, oy, oz = offset
+    return T_world_rgb[:, :3, 3] + ox * right + oy * forward + np.array([0.0, 0.0, oz])
+
+
+def _elbow(shoulder: np.ndarray, wrist: np.ndarray) -> np.ndarray:
+    """Elbow of a 0.29 m upper arm and 0.26 m forearm, bending down and outwards."""
+    from sim_eval.human import _two_link_ik
+
+    joint, _ = _two_link_ik(shoulder, wrist, (0.29, 0.26), hint=np.array([0.5, -0.4, -0.8]))
+    return joint
+
+
+def _u(rng: np.random.Generator, r: Range) -> float:
+    return float(rng.uniform(*r))
+
+
+def _pinch_rotation(jaw_world: np.ndarray, fingers_world: np.ndarray) -> np.ndarray:
+    """World pinch frame: x along the jaw (thumb -> index), y along the fingers."""
+    return gram_schmidt(jaw_world, fingers_world)
+
+
+def script_serve_bread(
+    layout: SceneLayout, rng: np.random.Generator, params: DemoParams | None = None
+) -> Demonstration:
+    """Sample one Serve Bread demonstration for a layout."""
+    p = params or DemoParams()
+    tl, hp = p.timeline, p.hand
+    croissant, plate = layout.object("croissant"), layout.object("plate")
+    table_h = layout.table_height_m
+    pair_mid = 0.5 * (croissant.T[:3, 3] + plate.T[:3, 3])
+
+    # --- head keyframes ---------------------------------------------------------------------
+    eye = np.array(
+        [
+            pair_mid[0] + rng.uniform(-0.05, 0.08),
+            -_u(rng, tl.stand_distance_m),
+            table_h + _u(rng, tl.eye_height_above_table_m),
+        ]
+    )
+    to_mid = pair_mid - eye
+    look_yaw = -np.arctan2(to_mid[0], to_mid[1])
+    look_pitch = -np.arctan2(-to_mid[2], np.linalg.norm(to_mid[:2]))
+    start = eye + np.array([rng.uniform(-0.15, 0.15), -_u(rng, tl.walk_in_distance_m), 0.0])
+    t = 0.0
+    keys = [HeadKey(t, start, np.array([rng.uniform(-0.1, 0.1), -0.3, 0.0]))]
+    bounds: list[tuple[str, float, float]] = []
+    walk_s = _u(rng, tl.walk_in_s)
+    sweep_kind = "walk" if rng.random() < tl.walk_sweep_probability else "pan"
+    sweep_s = _u(rng, tl.sweep_s)
+    if sweep_kind == "pan":
+        amp = np.deg2rad(_u(rng, tl.sweep_pan_deg))
+        keys.append(
+            HeadKey(walk_s, eye.copy(), np.array([look_yaw + amp * 0.3, look_pitch * 0.8, 0.0]))
+        )
+        bounds.append(("walk_in", 0.0, walk_s))
+        t = walk_s + _u(rng, tl.settle_s)
+        keys.append(HeadKey(t, eye.copy(), np.array([look_yaw + amp, look_pitch, 0.0])))
+        bounds.append(("settle", walk_s, t))
+        shift = np.array([rng.uniform(0.01, 0.04), 0.0, 0.0])
+        keys.append(HeadKey(t + sweep_s, eye + shift, np.array([look_yaw - amp, look_pitch, 0.0])))
+    else:
+        back = np.array([0.0, -_u(rng, tl.sweep_walk_m), 0.0])
+        keys.append(HeadKey(walk_s, eye + back, np.array([look_yaw, look_pitch * 0.9, 0.0])))
+        bounds.append(("walk_in", 0.0, walk_s))
+        t = walk_s + _u(rng, tl.settle_s)
+        keys.append(HeadKey(t, eye + back, np.array([look_yaw, look_pitch, 0.0])))
+        bounds.append(("settle", walk_s, t))
+        keys.append(HeadKey(t + sweep_s, eye.copy(), np.array([look_yaw, look_pitch, 0.0])))
+    bounds.append(("sweep", t, t + sweep_s))
+    t += sweep_s
+    settle = _u(rng, tl.settle_s)
+    manip_ypr = np.array(
+        [
+            look_yaw + rng.uniform(-0.05, 0.05),
+            look_pitch + rng.uniform(-0.05, 0.05),
+            rng.uniform(-0.03, 0.03),
+        ]
+    )
+    keys.append(HeadKey(t + settle, keys[-1].pos.copy(), manip_ypr))
+    bounds.append(("settle", t, t + settle))
+    t_manip = t + settle
+
+    # --- hand keyframes ---------------------------------------------------------------------
+    speed = _u(rng, hp.speed_scale)
+    yaw_c = np.arctan2(croissant.T[1, 0], croissant.T[0, 0])  # croissant long axis yaw
+    jaw = np.array([-np.sin(yaw_c), np.cos(yaw_c), 0.0])  # across the croissant, away from us
+    jaw = _rotz(np.deg2rad(rng.normal(0.0, hp.grasp_yaw_jitter_deg / 2))) @ jaw
+    lean = np.deg2rad(_u(rng, hp.finger_pitch_deg))
+    fingers = (
+        np.array([0.25, 0.0, 0.0])
+        + np.sin(lean) * np.array([0, 1.0, 0])
+        - np.array([0, 0, np.cos(lean)])
+    )
+    R_grasp = _pinch_rotation(jaw, fingers)
+    grasp_point = croissant.T[:3, 3].copy()
+    width = croissant.size_m[1]
+    open_grasp = opening_for_tip_distance(width * _u(rng, hp.squeeze))
+    pre = grasp_point + np.array([0.0, -0.02, _u(rng, hp.approach_height_m)])
+    via = (
+        0.5 * (pre + eye) + np.array([0.1, 0.1, -0.35]) + rng.normal(0, hp.approach_via_jitter_m, 3)
+    )
+
+    T_head_manip = make_T(_view_rotation(manip_ypr)[0] @ _R_VIEW_RGB, keys[-1].pos)
+    shoulder = shoulder_position(T_head_manip[None])[0]
+    rest_pos = shoulder + np.array([0.04, 0.05, -0.52])
+    R_rest = _pinch_rotation(np.array([0.0, 1.0, 0.0]), np.array([0.1, 0.0, -1.0]))
+
+    lift = grasp_point + np.array([0.0, 0.0, _u(rng, hp.lift_height_m)])
+    place_xy = plate.T[:2, 3] + rng.uniform(-hp.place_offset_m, hp.place_offset_m, 2)
+    place_z = table_h + 0.6 * PLATE_THICKNESS + croissant.size_m[2] / 2 + 0.002
+    place = np.array([*place_xy, place_z])
+    above_place = place + np.array([0.0, 0.0, lift[2] - grasp_point[2]])
+    R_place = _rotz(np.deg2rad(_u(rng, hp.place_yaw_deg))) @ R_grasp
+
+    def dur(a: np.ndarray, b: np.ndarray, v: float, lo: float) -> float:
+        return max(lo, float(np.linalg.norm(b - a)) / v) / speed
+
+    v_transport = _u(rng, hp.transport_speed_mps)
+    hand_keys: list[HandKey] = []
+
+    def key(dt: float, pos: np.ndarray, R: np.ndarray, opening: float) -> float:
+        tk = (hand_keys[-1].t if hand_keys else 0.0) + dt
+        hand_keys.append(HandKey(tk, make_T(R, pos), opening))
+        return tk
+
+    key(0.0, rest_pos, R_rest, 0.7)
+    key(t_manip + rng.uniform(0.0, 0.3), rest_pos, R_rest, 0.7)
+    key(
+        dur(rest_pos, via, 0.35, 0.7),
+        via,
+        Slerp([0, 1], Rotation.from_matrix([R_rest, R_grasp]))(0.6).as_matrix(),
+        0.9,
+    )
+    key(dur(via, pre, 0.3, 0.6), pre, R_grasp, 1.0)
+    key(dur(pre, grasp_point, 0.08, 0.8), grasp_point, R_grasp, open_grasp + 0.25)
+    t_attach = key(rng.uniform(0.35, 0.6) / speed, grasp_point, R_grasp, open_grasp)
+    key(dur(grasp_point, lift, 0.08, 0.7), lift, R_grasp, open_grasp)
+    key(dur(lift, above_place, v_transport, 1.0), above_place, R_place, open_grasp)
+    key(dur(above_place, place, 0.06, 0.8), place, R_place, open_grasp)
+    key(rng.uniform(0.15, 0.35), place, R_place, open_grasp)
+    t_detach = hand_keys[-1].t
+    key(rng.uniform(0.35, 0.55) / speed, place, R_place, 1.0)
+    up = place + np.array([0.0, -0.03, 0.08])
+    key(dur(place, up, 0.1, 0.6), up, R_place, 1.0)
+    t_done = key(dur(up, rest_pos, 0.35, 1.0), rest_pos, R_rest, 0.7)
+    bounds.append(("manipulation", t_manip, t_done))
+    hold = _u(rng, tl.hold_s)
+    duration = t_done + hold
+    key(hold, rest_pos, R_rest, 0.7)
+    bounds.append(("hold", t_done, duration + 1e-9))
+    keys.append(HeadKey(duration, keys[-1].pos.copy(), manip_ypr.copy()))
+
+    sway = np.array(
+        [
+            [
+                tl.head_sway_m * rng.uniform(0.5, 1.0),
+                rng.uniform(0.15, 0.4),
+                rng.uniform(0, 2 * np.pi),
+                ch,
+            ]
+            for ch in range(3)
+        ]
+        + [
+            [
+                np.deg2rad(tl.head_sway_deg) * rng.uniform(0.5, 1.0),
+                rng.uniform(0.15, 0.35),
+                rng.uniform(0, 2 * np.pi),
+                ch,
+            ]
+            for ch in range(3, 6)
+        ]
+    )
+    tremor = np.array(
+        [
+            [hp.tremor_m * rng.uniform(0.5, 1.0), rng.uniform(7, 11), rng.uniform(0, 2 * np.pi), ax]
+            for ax in range(3)
+        ]
+        + [
+            [
+                hp.wander_m * rng.uniform(0.5, 1.0),
+                rng.uniform(0.3, 0.7),
+                rng.uniform(0, 2 * np.pi),
+                ax,
+            ]
+            for ax in range(3)
+        ]
+    )
+    demo = Demonstration(
+        layout=layout,
+        duration_s=duration,
+        phase_bounds=bounds,
+        sweep_kind=sweep_kind,
+        head_keys=keys,
+        hand_keys=hand_keys,
+        t_attach_s=t_attach,
+        t_detach_s=t_detach,
+        T_pinch_object=np.eye(4),
+        sway=sway,
+        tremor=tremor,
+    )
+    # The croissant's pose in the pinch frame at the moment of attachment (tremor included).
+    T_pinch_at_attach = demo.pinch_pose(np.array([t_attach]))[0][0]
+    object.__setattr__(demo, "T_pinch_object", invert_T(T_pinch_at_attach) @ croissant.T)
+    return demo
+
+
+def _rotz(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def script_demonstration(
+    layout: SceneLayout, rng: np.random.Generator, params: DemoParams | None = None
+) -> Demonstration:
+    if layout.task == "serve_bread":
+        return script_serve_bread(layout, rng, params)
+    raise UnknownTaskError(f"no demonstration script for task {layout.task!r}")
+
+
+__all__ = [
+    "PAPER_MODE",
+    "PHASES",
+    "DemoParams",
+    "Demonstration",
+    "pinch_frame_local",
+    "script_demonstration",
+]
