@@ -13,4 +13,5 @@ pytest_plugins = [
     "tests.fixtures.datasets",
     "tests.fixtures.prefect",
     "tests.fixtures.visual",
+    "tests.fixtures.objects",
 ]
