@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -306,6 +306,18 @@ class DecodedRecording:
                 if start <= row < stop:
                     yield data
                 row += 1
+
+    def iter_images_at(self, indices: Sequence[int]) -> Iterator[np.ndarray]:
+        """Frames at increasing `indices`, decoding only those (one pass over their row groups)."""
+        wanted = sorted(set(int(i) for i in indices))
+        if not wanted:
+            return
+        if wanted[0] < 0 or wanted[-1] >= self.num_frames:
+            raise StageError(f"decode: frame index out of range 0..{self.num_frames - 1}")
+        keep = set(wanted)
+        for index, data in enumerate(self.iter_jpeg(wanted[0], wanted[-1] + 1), wanted[0]):
+            if index in keep:
+                yield decode_jpeg(data)
 
     def iter_images(self, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
         """Undistorted upright RGB frames (H, W, 3) uint8 of frames [start, stop)."""

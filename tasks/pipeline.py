@@ -1,0 +1,287 @@
+"""The preprocessing stages as cached Prefect tasks (DESIGN.md 3): load inputs, call, write.
+
+Stage graph per recording (each arrow an artefact key passed on):
+
+    recording ──> decode ──┬──> phases ──┬──> objects ──┐
+                           ├──> retarget ┼──────────────┴──> rows (latching, tokens)
+                           └─────────────┴──────────────────────^
+
+Each task returns its artefact key; its Prefect cache key is that artefact key (storage/
+artefacts.py), so an unchanged rerun is all cache hits and a changed parameter reruns only its
+stage and those downstream of it. Every task is idempotent: an artefact already on disk (a
+killed run, a lost Prefect record) is reused, not rebuilt.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+from prefect import task
+from pydantic import BaseModel, Field
+
+from schemas.constants import PALM_CENTER
+from schemas.errors import StageError
+from schemas.task_specs import TaskSpec
+from storage.artefacts import ArtefactStore, StageSpec
+from storage.datasets import DatasetCachePolicy, DatasetWriter, EpisodeMeta, dataset_id
+from storage.settings import get_settings
+from tasks.dataset import (
+    ROWS_VERSION,
+    EpisodeRows,
+    RowParams,
+    SplitParams,
+    episode_rows,
+    frame_columns,
+    split_recordings,
+)
+from tasks.decode import DECODE_VERSION, DecodedRecording, DecodeParams, write_decoded
+from tasks.objects import ObjectParams, localize_objects, select_sweep_frames
+from tasks.phases import PHASES_VERSION, PhaseParams, PhaseResult, detect_phases
+from tasks.recordings import open_recording
+from tasks.retarget import RETARGET_VERSION, RetargetParams, RetargetResult, retarget_hands
+
+log = logging.getLogger(__name__)
+
+OBJECTS_VERSION = "1"
+
+DECODE = StageSpec("decode", DECODE_VERSION, ("recording_id",))
+PHASES = StageSpec("phases", PHASES_VERSION, ("decode_key",))
+RETARGET = StageSpec("retarget", RETARGET_VERSION, ("decode_key",))
+OBJECTS = StageSpec("objects", OBJECTS_VERSION, ("decode_key", "phases_key"))
+ROWS = StageSpec("rows", ROWS_VERSION, ("decode_key", "phases_key", "retarget_key", "objects_key"))
+STAGES = (DECODE, PHASES, RETARGET, OBJECTS, ROWS)
+
+
+class ObjectStageParams(BaseModel, frozen=True):
+    """The objects stage depends on the task spec's objects too (their appearance hints)."""
+
+    task_spec: TaskSpec
+    objects: ObjectParams = Field(default_factory=ObjectParams)
+
+
+class RowStageParams(BaseModel, frozen=True):
+    task_spec: TaskSpec
+    rows: RowParams = Field(default_factory=RowParams)
+
+
+def _build(stage: StageSpec, key: str, write: Callable[[Path], None]) -> str:
+    store = ArtefactStore.from_settings()
+    if store.exists(stage.name, key):
+        log.info("%s %s: artefact exists, reused", stage.name, key[:12])
+        return key
+    with store.write(stage.name, key) as folder:
+        write(folder)
+    return key
+
+
+def artefact_path(stage: StageSpec, key: str) -> Path:
+    return ArtefactStore.from_settings().path(stage.name, key)
+
+
+# --- decode -------------------------------------------------------------------------------------
+
+
+@task(name="decode", cache_policy=DECODE.cache_policy)
+def decode_task(recording_id: str, recording_path: str, params: DecodeParams) -> str:
+    key = DECODE.key(params, recording_id=recording_id)
+    return _build(
+        DECODE,
+        key,
+        lambda folder: write_decoded(
+            open_recording(Path(recording_path)), params, folder, label=recording_id[:12]
+        ),
+    )
+
+
+def load_decoded(decode_key: str) -> DecodedRecording:
+    return DecodedRecording(artefact_path(DECODE, decode_key))
+
+
+# --- phases -------------------------------------------------------------------------------------
+
+
+@task(name="phases", cache_policy=PHASES.cache_policy)
+def phases_task(decode_key: str, params: PhaseParams) -> str:
+    def write(folder: Path) -> None:
+        arrays = load_decoded(decode_key).arrays
+        # The palm centre is the robust per-hand point phase detection asks for (E.2).
+        palms = np.where(arrays.valid[..., None], arrays.landmarks_world[:, :, PALM_CENTER], np.nan)
+        result = detect_phases(arrays.timestamps_ns, arrays.T_world_device, palms, params)
+        if not result.episodes:
+            raise StageError("phases: no manipulation phase (no MANIP or FINISHED frames)")
+        np.savez(
+            folder / "phases.npz",
+            modes=result.modes,
+            episodes=np.asarray(result.episodes, np.int64).reshape(-1, 2),
+        )
+
+    return _build(PHASES, PHASES.key(params, decode_key=decode_key), write)
+
+
+def load_phases(phases_key: str) -> PhaseResult:
+    with np.load(artefact_path(PHASES, phases_key) / "phases.npz") as data:
+        episodes = [(int(a), int(b)) for a, b in data["episodes"]]
+        return PhaseResult(modes=data["modes"], episodes=episodes)
+
+
+# --- retarget -----------------------------------------------------------------------------------
+
+
+@task(name="retarget", cache_policy=RETARGET.cache_policy)
+def retarget_task(decode_key: str, params: RetargetParams) -> str:
+    def write(folder: Path) -> None:
+        arrays = load_decoded(decode_key).arrays
+        result = retarget_hands(arrays.landmarks_world, arrays.confidence, arrays.valid, params)
+        if not result.valid.any():
+            raise StageError("retarget: the hands are never tracked with enough confidence")
+        np.savez(
+            folder / "retarget.npz",
+            T_world_ee=result.T_world_ee,
+            grasp=result.grasp,
+            grasp_closed=result.grasp_closed,
+            valid=result.valid,
+        )
+
+    return _build(RETARGET, RETARGET.key(params, decode_key=decode_key), write)
+
+
+def load_retarget(retarget_key: str) -> RetargetResult:
+    with np.load(artefact_path(RETARGET, retarget_key) / "retarget.npz") as data:
+        return RetargetResult(**{k: data[k] for k in data.files})
+
+
+# --- objects ------------------------------------------------------------------------------------
+
+
+@task(name="objects", cache_policy=OBJECTS.cache_policy)
+def objects_task(decode_key: str, phases_key: str, params: ObjectStageParams) -> str:
+    """Object world poses from the sweep before each episode (they move between episodes)."""
+
+    def write(folder: Path) -> None:
+        decoded = load_decoded(decode_key)
+        arrays = decoded.arrays
+        poses, report = [], []
+        for first, _ in load_phases(phases_key).episodes:
+            sweep = select_sweep_frames(
+                arrays.timestamps_ns, arrays.T_world_camera, first, params.objects.sweep
+            )
+            estimates = localize_objects(
+                decoded.iter_images_at(sweep),
+                decoded.camera.K,
+                arrays.T_world_camera[sweep],
+                params.task_spec,
+                params.objects,
+            )
+            poses.append(np.stack([e.T_world_obj for e in estimates]))
+            report.append(
+                {
+                    e.name: {
+                        "reprojection_error_px": e.reprojection_error_px,
+                        "num_views": e.num_views,
+                        "num_points": len(e.points_world),
+                    }
+                    for e in estimates
+                }
+            )
+        np.savez(folder / "objects.npz", T_world_objects=np.stack(poses))
+        (folder / "objects.json").write_text(json.dumps(report, indent=2))
+
+    key = OBJECTS.key(params, decode_key=decode_key, phases_key=phases_key)
+    return _build(OBJECTS, key, write)
+
+
+def load_object_poses(objects_key: str) -> np.ndarray:
+    """(E, M, 4, 4) world poses per episode and object (task-spec order)."""
+    with np.load(artefact_path(OBJECTS, objects_key) / "objects.npz") as data:
+        return data["T_world_objects"]
+
+
+# --- rows (latching, tokens, actions, 2D trace) -------------------------------------------------
+
+
+@task(name="rows", cache_policy=ROWS.cache_policy)
+def rows_task(
+    decode_key: str, phases_key: str, retarget_key: str, objects_key: str, params: RowStageParams
+) -> str:
+    def write(folder: Path) -> None:
+        decoded = load_decoded(decode_key)
+        gripper = load_retarget(retarget_key)
+        T_world_objects = load_object_poses(objects_key)
+        for i, (first, last) in enumerate(load_phases(phases_key).episodes):
+            rows = episode_rows(
+                first,
+                last,
+                decoded.arrays,
+                decoded.camera,
+                gripper,
+                T_world_objects[i],
+                params.task_spec,
+                params.rows,
+            )
+            rows.save(folder / f"episode-{i:04d}.npz")
+
+    key = ROWS.key(
+        params,
+        decode_key=decode_key,
+        phases_key=phases_key,
+        retarget_key=retarget_key,
+        objects_key=objects_key,
+    )
+    return _build(ROWS, key, write)
+
+
+def load_rows(rows_key: str) -> list[EpisodeRows]:
+    folder = artefact_path(ROWS, rows_key)
+    return [EpisodeRows.load(p) for p in sorted(folder.glob("episode-*.npz"))]
+
+
+# --- dataset ------------------------------------------------------------------------------------
+
+
+class DatasetParams(BaseModel, frozen=True):
+    split: SplitParams = Field(default_factory=SplitParams)
+
+
+@task(name="dataset", cache_policy=DatasetCachePolicy())
+def dataset_task(
+    task_name: str,
+    recording_keys: dict[str, str],
+    decode_keys: dict[str, str],
+    stage_keys: dict[str, str],
+    stage_params: dict[str, dict],
+    params: DatasetParams,
+) -> str:
+    """Write the Parquet dataset of the recordings' rows; returns its id (content-addressed).
+
+    `recording_keys` maps each recording to its rows key, which determines everything else.
+    Until the visual stage is wired in, the image column holds the undistorted frame.
+    """
+    datasets_dir = get_settings().path("datasets")
+    ds_id = dataset_id(task_name, recording_keys, params)
+    if (datasets_dir / ds_id / "dataset.json").is_file():
+        log.info("dataset %s exists, reused", ds_id)
+        return ds_id
+    splits = split_recordings(list(recording_keys), params.split)
+    frame_dt_ns: list[np.ndarray] = []
+    with DatasetWriter(datasets_dir, ds_id) as writer:
+        for recording_id in sorted(recording_keys):
+            decoded = load_decoded(decode_keys[recording_id])
+            frame_dt_ns.append(np.diff(decoded.arrays.timestamps_ns))
+            for rows in load_rows(recording_keys[recording_id]):
+                images = list(decoded.iter_jpeg(rows.first_frame, rows.last_frame + 1))
+                meta = EpisodeMeta(
+                    recording_id=recording_id,
+                    first_frame=rows.first_frame,
+                    last_frame=rows.last_frame,
+                    split=splits[recording_id],
+                    T_world_ref=rows.T_world_ref,
+                    intrinsics=decoded.camera.intrinsics,
+                )
+                writer.add_episode(meta, frame_columns(rows, images))
+        fps = 1e9 / float(np.median(np.concatenate(frame_dt_ns)))
+        writer.finish(task_name, sorted(recording_keys), stage_keys, stage_params, fps)
+    return ds_id
