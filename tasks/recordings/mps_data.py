@@ -10,10 +10,12 @@ timestamp (DESIGN.md 4.2), never matched by row index.
 from __future__ import annotations
 
 import contextlib
+import itertools
 import logging
 import os
 import sys
 import tempfile
+import threading
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from datetime import timedelta
@@ -25,7 +27,7 @@ from projectaria_tools.core import mps
 
 from schemas.constants import NUM_HAND_LANDMARKS
 from schemas.errors import InvalidRecordingError
-from schemas.geometry import interpolate_poses, transform_points
+from schemas.geometry import interpolate_poses, make_T, quat_xyzw_to_matrix, transform_points
 from schemas.recording import HandObservations
 from tasks.recordings.mps_format import (
     HAND_TRACKING_CSV,
@@ -41,6 +43,7 @@ logger = logging.getLogger(__name__)
 
 # Hand samples further apart than this are not interpolated across (issue 2, DESIGN.md 4.1).
 HAND_MAX_GAP_NS = 100_000_000
+_capture_lock = threading.RLock()
 
 
 @contextlib.contextmanager
@@ -49,13 +52,14 @@ def native_output_captured() -> Iterator[list[str]]:
 
     projectaria_tools' C++ side logs to fd 1 and 2 (it would corrupt `--json` output) and
     reports some faults only there, such as records dropped from a truncated VRS file. The
-    captured text is yielded as lines once the block ends, and logged at debug level.
+    captured text is yielded as lines once the block ends, and logged at debug level. The
+    descriptors are process-wide, so captures are serialised across threads.
     """
     lines: list[str] = []
-    sys.stdout.flush()
-    sys.stderr.flush()
-    saved = (os.dup(1), os.dup(2))
-    with tempfile.TemporaryFile(mode="w+b") as sink:
+    with _capture_lock, tempfile.TemporaryFile(mode="w+b") as sink:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        saved = (os.dup(1), os.dup(2))
         os.dup2(sink.fileno(), 1)
         os.dup2(sink.fileno(), 2)
         try:
@@ -112,10 +116,19 @@ def _check_header(
         )
 
 
+def _raw_cell(path: Path, row: int, column: str) -> str:
+    """The text of one cell (row 0 = first data row), for error messages."""
+    with path.open(errors="replace") as f:
+        header = f.readline().rstrip("\n").split(",")
+        line = next(itertools.islice(f, row, None), "").rstrip("\n").split(",")
+    index = header.index(column)
+    return line[index] if index < len(line) else ""
+
+
 def _read_checked_table(path: Path, text_columns: Sequence[str]) -> pd.DataFrame:
     """The CSV as numbers, after checking every value is finite and timestamps increase."""
     try:
-        table = pd.read_csv(path, dtype=str, keep_default_na=False)
+        table = pd.read_csv(path, dtype={c: str for c in text_columns})
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as e:
         raise InvalidRecordingError(path, "contents", f"a CSV file ({e})") from None
     if table.empty:
@@ -123,14 +136,16 @@ def _read_checked_table(path: Path, text_columns: Sequence[str]) -> pd.DataFrame
     for column in table.columns:
         if column in text_columns:
             continue
-        values = pd.to_numeric(table[column], errors="coerce").to_numpy(dtype=np.float64)
-        bad = np.flatnonzero(~np.isfinite(values))
+        values = table[column]
+        if not pd.api.types.is_numeric_dtype(values):
+            values = pd.to_numeric(values, errors="coerce")
+        bad = np.flatnonzero(~np.isfinite(values.to_numpy(np.float64)))
         if len(bad):
-            raw = table[column].iloc[bad[0]]
             raise InvalidRecordingError(
-                path, f"line {bad[0] + 2}, column {column}", f"a finite number, got {raw!r}"
+                path,
+                f"line {bad[0] + 2}, column {column}",
+                f"a finite number, got {_raw_cell(path, int(bad[0]), column)!r}",
             )
-        table[column] = values
     t = table["tracking_timestamp_us"].to_numpy()
     back = np.flatnonzero(np.diff(t) <= 0)
     if len(back):
@@ -138,7 +153,7 @@ def _read_checked_table(path: Path, text_columns: Sequence[str]) -> pd.DataFrame
         raise InvalidRecordingError(
             path,
             f"line {line}, column tracking_timestamp_us",
-            f"strictly increasing timestamps ({int(t[back[0] + 1])} follows {int(t[back[0]])})",
+            f"strictly increasing timestamps ({t[back[0] + 1]} follows {t[back[0]]})",
         )
     return table
 
@@ -160,16 +175,23 @@ def _reader_rows(path: Path, rows: list, expected: int) -> list:
 
 
 def read_trajectory(path: Path) -> Trajectory:
-    """Read and check an MPS closed_loop_trajectory.csv (the 20 columns, geo columns allowed)."""
+    """Read and check an MPS closed_loop_trajectory.csv (the 20 columns, geo columns allowed).
+
+    projectaria's reader must accept the file; the values come from the checked table, the
+    same numbers it parses, because converting its per-row pose objects costs about 13 µs a row
+    (8 s for ten minutes at 1 kHz).
+    """
     header = _read_header(path)
     _check_header(path, header, TRAJECTORY_COLUMNS, TRAJECTORY_GEO_COLUMNS)
     table = _read_checked_table(path, text_columns=("graph_uid",))
     with native_output_captured():
         poses = mps.read_closed_loop_trajectory(str(path))
-    poses = _reader_rows(path, poses, len(table))
+    _reader_rows(path, poses, len(table))
+    columns = ("tx", "ty", "tz", "qx", "qy", "qz", "qw")
+    pose7 = table[[f"{c}_world_device" for c in columns]].to_numpy(np.float64)
     return Trajectory(
-        timestamps_ns=np.array([_us(p.tracking_timestamp) for p in poses], np.int64) * 1000,
-        T_world_device=np.stack([p.transform_world_device.to_matrix() for p in poses]),
+        timestamps_ns=table["tracking_timestamp_us"].to_numpy(np.int64) * 1000,
+        T_world_device=make_T(quat_xyzw_to_matrix(pose7[:, 3:]), pose7[:, :3]),
     )
 
 

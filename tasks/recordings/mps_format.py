@@ -9,7 +9,6 @@ with six significant digits, zeros and -1 confidence where a hand is not tracked
 
 from __future__ import annotations
 
-import csv
 import json
 from collections.abc import Iterable
 from pathlib import Path
@@ -106,17 +105,12 @@ GRAVITY_WORLD = (0.0, 0.0, -9.81)
 MPS_VERSION = "1.2.3"  # the version string the real sample summaries carry
 
 
-def _write_csv(path: Path, header: Iterable[str], rows: Iterable[list[str]]) -> None:
+def _write_csv(path: Path, header: Iterable[str], row_format: str, rows: Iterable[tuple]) -> None:
+    """Write rows with one %-format per row: fast enough for hours of 1 kHz trajectory."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", newline="") as f:
-        writer = csv.writer(f, lineterminator="\n")
-        writer.writerow(header)
-        writer.writerows(rows)
-
-
-def _g(x: float) -> str:
-    """Six significant digits, as the C++ stream defaults in MPS hand CSVs ('0', '-1', '0.99')."""
-    return f"{x:.6g}"
+    with path.open("w") as f:
+        f.write(",".join(header) + "\n")
+        f.writelines(row_format % row + "\n" for row in rows)
 
 
 def _derivatives_device(
@@ -151,21 +145,23 @@ def write_closed_loop_trajectory(
     T = np.asarray(T_world_device, dtype=np.float64)
     q_xyzw = matrix_to_quat_xyzw(T[:, :3, :3])
     v_device, w_device = _derivatives_device(t_us * 1e-6, T)
-    rows = (
+    numbers = np.concatenate(
+        [T[:, :3, 3], q_xyzw, v_device, w_device, np.tile(GRAVITY_WORLD, (len(t_us), 1))], axis=1
+    )
+    row_format = ",".join(
         [
-            graph_uid,
-            str(int(t_us[i])),
-            str(int(utc_offset_ns + int(t_us[i]) * 1000)),
-            *(f"{x:.6f}" for x in T[i, :3, 3]),
-            *(f"{x:.9f}" for x in q_xyzw[i]),
-            *(f"{x:.6f}" for x in v_device[i]),
-            *(f"{x:.6f}" for x in w_device[i]),
-            *(f"{x:.6f}" for x in GRAVITY_WORLD),
+            graph_uid.replace("%", "%%"),
+            "%d",
+            "%d",
+            *["%.6f"] * 3,
+            *["%.9f"] * 4,
+            *["%.6f"] * 9,
             f"{quality_score:g}",
         ]
-        for i in range(len(t_us))
     )
-    _write_csv(path, TRAJECTORY_COLUMNS, rows)
+    utc_ns = [utc_offset_ns + t * 1000 for t in t_us.tolist()]
+    rows = zip(t_us.tolist(), utc_ns, *(numbers.T + 0.0).tolist(), strict=True)
+    _write_csv(path, TRAJECTORY_COLUMNS, row_format, rows)
 
 
 def hand_wrist_frames(
@@ -210,28 +206,33 @@ def write_hand_tracking_results(
     conf = np.asarray(confidence, dtype=np.float64)
     tracked = (conf >= 0) & np.isfinite(lm).all(axis=(-1, -2))
     lm_filled = np.where(tracked[..., None, None], lm, 0.0)
-    per_side = []
+    confidence_out = np.where(tracked, conf, -1.0)
+    wrist_poses, normals = [], []
     for h, side in enumerate(HAND_SIDES):
         palm_n, wrist_n, T = hand_wrist_frames(lm_filled[:, h], side)
         T[~tracked[:, h]] = np.eye(4)  # keeps the quaternion conversion defined
         pose7 = np.concatenate([T[:, :3, 3], matrix_to_quat_xyzw(T[:, :3, :3])], axis=-1)
         pose7[~tracked[:, h]] = (0, 0, 0, 0, 0, 0, 1)
-        normals = np.concatenate([palm_n, wrist_n], axis=-1)
-        normals[~tracked[:, h]] = 0.0
-        per_side.append((pose7, normals))
-
-    def row(i: int) -> list[str]:
-        values: list[str] = [str(int(t_us[i]))]
-        for h in range(2):
-            values.append(_g(conf[i, h]) if tracked[i, h] else "-1")
-            values.extend(_g(x) for x in lm_filled[i, h].ravel())
-        for h in range(2):
-            values.extend(_g(x) for x in per_side[h][0][i])
-        for h in range(2):
-            values.extend(_g(x) for x in per_side[h][1][i])
-        return values
-
-    _write_csv(path, HAND_TRACKING_V2_COLUMNS, (row(i) for i in range(len(t_us))))
+        side_normals = np.concatenate([palm_n, wrist_n], axis=-1)
+        side_normals[~tracked[:, h]] = 0.0
+        wrist_poses.append(pose7)
+        normals.append(side_normals)
+    flat = lm_filled.reshape(len(t_us), 2, -1)
+    numbers = np.concatenate(
+        [
+            confidence_out[:, :1],
+            flat[:, 0],
+            confidence_out[:, 1:],
+            flat[:, 1],
+            *wrist_poses,
+            *normals,
+        ],
+        axis=1,
+    )
+    # Six significant digits, as MPS's C++ streams write them ('0', '-1', '0.999299').
+    row_format = ",".join(["%d", *["%.6g"] * numbers.shape[1]])
+    rows = zip(t_us.tolist(), *(numbers.T + 0.0).tolist(), strict=True)
+    _write_csv(path, HAND_TRACKING_V2_COLUMNS, row_format, rows)
 
 
 def _write_json(path: Path, content: dict) -> None:
