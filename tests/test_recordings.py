@@ -29,6 +29,7 @@ from tasks.recordings.mps_format import (
     hand_wrist_frames,
     write_closed_loop_trajectory,
     write_hand_tracking_results,
+    write_online_calibration,
 )
 from tests.fixtures.recordings import (
     DEVICE_CALIBRATION,
@@ -189,6 +190,17 @@ def test_hand_writer_derives_wrist_pose_and_normals_like_mps() -> None:
             mps_T = hand.transform_device_wrist.to_matrix()
             np.testing.assert_allclose(T_device_wrist[:3, 3], mps_T[:3, 3], atol=1e-6)
             assert np.degrees(rotation_angle(T_device_wrist[:3, :3], mps_T[:3, :3])) < 20
+
+
+def test_online_calibration_writer_is_read_by_projectaria(tmp_path: Path) -> None:
+    path = tmp_path / "online_calibration.jsonl"
+    write_online_calibration(path, np.array([1_000, 101_000]), DEVICE_CALIBRATION.read_text())
+    records = mps.read_online_calibration(str(path))
+    assert [r.tracking_timestamp.total_seconds() for r in records] == [0.001, 0.101]
+    labels = [c.get_label() for c in records[0].camera_calibs]
+    assert labels == ["camera-slam-left", "camera-slam-right", "camera-rgb"]
+    rgb = records[1].get_camera_calib("camera-rgb")
+    np.testing.assert_allclose(rgb.get_focal_lengths(), [1214.026, 1214.026], atol=1e-3)
 
 
 # --- hand interpolation --------------------------------------------------------------------------

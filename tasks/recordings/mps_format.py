@@ -284,6 +284,36 @@ def write_hand_summary(path: Path, confidence: np.ndarray) -> None:
     )
 
 
+# The cameras MPS calibrates online (SLAM pair and RGB; not the eye-tracking cameras).
+ONLINE_CALIBRATION_CAMERAS = ("camera-slam-left", "camera-slam-right", "camera-rgb")
+
+
+def write_online_calibration(
+    path: Path,
+    tracking_timestamps_us: np.ndarray,
+    device_calibration_json: str,
+    *,
+    utc_offset_ns: int = 1_700_000_000_000_000_000,
+) -> None:
+    """MPS online_calibration.jsonl: the factory calibration repeated at each given time.
+
+    A synthetic recording's cameras do not drift, so its online calibration is the factory one
+    (device_calibration.json), in the JSON-lines layout `mps.read_online_calibration` reads.
+    """
+    factory = json.loads(device_calibration_json)
+    cameras = [c for c in factory["CameraCalibrations"] if c["Label"] in ONLINE_CALIBRATION_CAMERAS]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w") as f:
+        for t_us in np.asarray(tracking_timestamps_us, dtype=np.int64).tolist():
+            record = {
+                "utc_timestamp_ns": utc_offset_ns + t_us * 1000,
+                "tracking_timestamp_us": t_us,
+                "ImuCalibrations": factory["ImuCalibrations"],
+                "CameraCalibrations": cameras,
+            }
+            f.write(json.dumps(record) + "\n")
+
+
 def write_mps_folder(
     mps_dir: Path,
     trajectory_timestamps_us: np.ndarray,
