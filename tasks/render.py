@@ -144,23 +144,20 @@ def render_gripper(
     corners_ee = centres[:, None, :] + half[:, None, :] * _BOX_SIGNS[None]  # (4, 8, 3)
     corners_cam = transform_points(T_cam_ee, corners_ee)
     uv, in_front = project_points(corners_cam, K, params.near_m)
-    jaw_rgb = np.array(params.closed_rgb if closed else params.open_rgb, float)
-    colours = [jaw_rgb, jaw_rgb, np.array(params.body_rgb, float), np.array(params.body_rgb, float)]
+    face_centres = corners_cam[:, _BOX_FACES].mean(axis=2)  # (4 boxes, 6 faces, 3)
     normals_cam = _BOX_NORMALS @ T_cam_ee[:3, :3].T  # (6, 3), the same for every box
-    faces = []
-    for box in range(len(centres)):
-        if not in_front[box].all():
-            continue
-        face_corners = corners_cam[box][_BOX_FACES]  # (6, 4, 3)
-        face_centres = face_corners.mean(axis=1)
-        facing = -np.einsum("fi,fi->f", normals_cam, face_centres)
-        distance = np.linalg.norm(face_centres, axis=1)
-        for f in np.nonzero(facing > 0)[0]:
-            shade = 0.45 + 0.55 * facing[f] / distance[f]
-            faces.append((distance[f], uv[box][_BOX_FACES[f]], colours[box] * shade))
-    for _, polygon, colour in sorted(faces, key=lambda face: -face[0]):
-        points = np.round(np.clip(polygon, -1e4, 1e4) * _SCALE).astype(np.int32)
-        cv2.fillConvexPoly(image, points, tuple(float(c) for c in colour), cv2.LINE_8, _SHIFT)
+    distance = np.linalg.norm(face_centres, axis=-1)
+    cos_facing = -np.einsum("fi,bfi->bf", normals_cam, face_centres) / distance
+    visible = (cos_facing > 0) & in_front.all(axis=1)[:, None]
+    jaw_rgb = params.closed_rgb if closed else params.open_rgb
+    base = np.array([jaw_rgb, jaw_rgb, params.body_rgb, params.body_rgb], float)  # per box
+    colours = base[:, None, :] * (0.45 + 0.55 * cos_facing[..., None])  # (4, 6, 3)
+    polygons = np.round(np.clip(np.nan_to_num(uv), -1e4, 1e4)[:, _BOX_FACES] * _SCALE)
+    polygons = polygons.astype(np.int32, order="C")  # (4, 6, 4, 2), C order for cv2
+    boxes, faces = np.nonzero(visible)
+    for i in np.argsort(-distance[boxes, faces], kind="stable"):
+        b, f = boxes[i], faces[i]
+        cv2.fillConvexPoly(image, polygons[b, f], colours[b, f].tolist(), cv2.LINE_8, _SHIFT)
 
 
 def render_keypoints(
@@ -171,9 +168,8 @@ def render_keypoints(
     for index, points in enumerate(keypoints_cam):
         colour = params.keypoint_palette[index % len(params.keypoint_palette)]
         uv, in_front = project_points(np.asarray(points).reshape(-1, 3), K, params.near_m)
-        for u, v in np.round(uv[in_front] * _SCALE).astype(np.int64):
-            if abs(u) < 1e5 and abs(v) < 1e5:
-                cv2.circle(image, (int(u), int(v)), radius, colour, -1, cv2.LINE_8, _SHIFT)
+        for u, v in np.round(np.clip(uv[in_front], -1e4, 1e4) * _SCALE).astype(np.int64).tolist():
+            cv2.circle(image, (u, v), radius, colour, -1, cv2.LINE_8, _SHIFT)
 
 
 def render_observation(

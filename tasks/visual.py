@@ -24,6 +24,10 @@ from schemas.geometry import invert_T, transform_points
 from tasks.perception.inpaint import CameraView, Inpainter, InpaintParams
 from tasks.render import RenderParams, project_points, render_observation
 
+# Sub-pixel precision of cv2 drawing: coordinates are fixed point with this many fraction bits.
+_SHIFT = 4
+_SCALE = float(1 << _SHIFT)
+
 # projectaria_tools' `kHandJointConnections` (Aria landmark order, DESIGN.md 4.2): wrist to
 # each finger base, the finger chains, and the knuckle line.
 HAND_SEGMENTS = np.array(
@@ -74,17 +78,27 @@ def _clip_to_near(a: np.ndarray, b: np.ndarray, near_m: float):
     return a, b, keep
 
 
-def _fill_capsule(mask: np.ndarray, p0, p1, r0: float, r1: float) -> None:
-    """A tapered 2D capsule: discs of radius r0 at p0 and r1 at p1 and the quad between."""
-    cv2.circle(mask, (round(p0[0]), round(p0[1])), max(round(r0), 1), 1, -1)
-    cv2.circle(mask, (round(p1[0]), round(p1[1])), max(round(r1), 1), 1, -1)
+def _fill_capsules(mask: np.ndarray, p0: np.ndarray, p1: np.ndarray, r0: np.ndarray, r1) -> None:
+    """Tapered 2D capsules: discs of radius r0 at p0 (S, 2) and r1 at p1, and the quads between.
+
+    Geometry is computed for all S at once; only the cv2 calls loop (sub-pixel, fixed point).
+    """
+    p0, p1 = np.clip(p0, -1e4, 1e4), np.clip(p1, -1e4, 1e4)
+    r0, r1 = np.clip(r0, 1.0, 1e4), np.clip(r1, 1.0, 1e4)
     d = p1 - p0
-    length = float(np.hypot(*d))
-    if length < 1e-6:
-        return
-    n = np.array([-d[1], d[0]]) / length
-    quad = np.array([p0 + n * r0, p1 + n * r1, p1 - n * r1, p0 - n * r0])
-    cv2.fillConvexPoly(mask, np.round(quad).astype(np.int32), 1)
+    length = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9)
+    n = np.column_stack([-d[:, 1], d[:, 0]]) / length[:, None]
+    quads = np.stack(
+        [p0 + n * r0[:, None], p1 + n * r1[:, None], p1 - n * r1[:, None], p0 - n * r0[:, None]],
+        axis=1,
+    )
+    for quad in np.round(quads * _SCALE).astype(np.int32):
+        cv2.fillConvexPoly(mask, quad, 1, cv2.LINE_8, _SHIFT)
+    discs = np.round(
+        np.column_stack([np.vstack([p0, p1]), np.concatenate([r0, r1])]) * _SCALE
+    ).astype(np.int64)
+    for u, v, r in discs.tolist():
+        cv2.circle(mask, (u, v), r, 1, -1, cv2.LINE_8, _SHIFT)
 
 
 def draw_capsules(
@@ -106,10 +120,7 @@ def draw_capsules(
     a, b = a[keep], b[keep]
     uv_a, _ = project_points(a, K, near_m * 0.999)
     uv_b, _ = project_points(b, K, near_m * 0.999)
-    uv_a, uv_b = np.clip(uv_a, -1e4, 1e4), np.clip(uv_b, -1e4, 1e4)
-    r_a, r_b = K[0, 0] * radius_m / a[:, 2], K[0, 0] * radius_m / b[:, 2]
-    for s in range(len(a)):
-        _fill_capsule(mask, uv_a[s], uv_b[s], min(r_a[s], 1e4), min(r_b[s], 1e4))
+    _fill_capsules(mask, uv_a, uv_b, K[0, 0] * radius_m / a[:, 2], K[0, 0] * radius_m / b[:, 2])
 
 
 def _distance_to_border(p: np.ndarray, d: np.ndarray, height: int, width: int) -> float:
@@ -144,7 +155,9 @@ def _draw_forearm(
     end_half_width = half_width * params.forearm_taper
     reach = _distance_to_border(wrist_uv, direction, height, width) + end_half_width
     end_uv = wrist_uv + direction * min(reach, 1e4)
-    _fill_capsule(mask, np.clip(wrist_uv, -1e4, 1e4), end_uv, half_width, end_half_width)
+    _fill_capsules(
+        mask, wrist_uv[None], end_uv[None], np.array([half_width]), np.array([end_half_width])
+    )
 
 
 def hand_arm_mask(

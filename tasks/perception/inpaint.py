@@ -50,10 +50,10 @@ class InpaintParams(BaseModel):
 
     backend: Literal["opencv", "plate"] = "plate"
     method: Literal["telea", "ns"] = "telea"
-    radius_px: int = Field(3, ge=1)  # OpenCV's neighbourhood radius
+    radius_px: int = Field(2, ge=1)  # OpenCV's neighbourhood radius
     # Holes wider than this (pixels, half-width) are inpainted at half resolution: Telea's
     # cost grows with the hole area and its fill is smooth there anyway.
-    coarse_above_px: int = Field(6, ge=1)
+    coarse_above_px: int = Field(3, ge=1)
     max_plates: int = Field(3, ge=1)  # plates tried per frame, nearest viewpoint first
     plate_near_m: float = Field(0.05, gt=0)
 
