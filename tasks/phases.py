@@ -18,8 +18,10 @@ Order of operations (the paper lists the rules, not their order; this is ours):
    further buffer. MANIP runs that this leaves shorter than `min_stop_hold_frames` become
    TRANSITION, so that no episode is a sliver between two fast hand motions.
 6. FINISHED: in the last MANIP run of the recording, the trailing frames in which the head is
-   stopped and no tracked hand moves faster than v_stop (the same window mean) form the final
-   hold; if they last at least `finished_stop_frames` they become FINISHED.
+   stopped and no tracked hand moves faster than v_stop form the final hold; if they last at
+   least `finished_stop_frames` they become FINISHED. Hand stillness is the mean velocity over
+   a centred `finished_stop_frames` window: over one second tracker noise averages out, while
+   slow manipulation (a few cm/s) does not.
 7. Episodes: contiguous runs of MANIP or FINISHED frames, as inclusive frame ranges.
 """
 
@@ -191,7 +193,11 @@ def detect_phases(
 
     if manip_runs:
         a, b = manip_runs[-1]
-        still = stop[a : b + 1] & ~(fastest[a : b + 1] > params.v_stop_mps)
+        hold_speed = hand_window_speed(  # windows clipped to the run
+            timestamps_ns[a : b + 1], hands[a : b + 1], params.finished_stop_frames
+        )
+        hold_fastest = np.max(np.nan_to_num(hold_speed, nan=-np.inf), axis=1)
+        still = stop[a : b + 1] & ~(hold_fastest > params.v_stop_mps)
         moving = np.flatnonzero(~still)
         hold_start = a + (moving[-1] + 1 if len(moving) else 0)
         if b - hold_start + 1 >= params.finished_stop_frames:

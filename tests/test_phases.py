@@ -1,0 +1,142 @@
+"""Phase detection (appendix E.2) on a generated head-and-hand timeline with known phases."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from schemas.errors import StageError
+from schemas.geometry import make_T
+from tasks.phases import Mode, PhaseParams, detect_phases, head_speeds, runs
+
+FPS = 30
+
+
+def _timeline(seed: int = 0, trailing_walk: bool = False):
+    """Walk 3 s, pan sweep 2 s, turn back 0.6 s, stand 10 s manipulating (a fast reach), hold 2 s.
+
+    Returns timestamps, T_world_device, hand positions (NaN while walking) and the true labels.
+    """
+    rng = np.random.default_rng(seed)
+    segments = [("walk", 3.0), ("sweep", 2.0), ("turn", 0.6), ("manip", 10.0), ("hold", 2.0)]
+    if trailing_walk:
+        segments.append(("walk_away", 2.0))
+    labels = np.concatenate([[name] * int(d * FPS) for name, d in segments])
+    n = len(labels)
+    t = np.arange(n) / FPS
+    pos = np.zeros((n, 3))
+    yaw = np.zeros(n)
+    walk = labels == "walk"
+    pos[walk, 1] = 1.0 * t[walk]  # 1 m/s forward
+    pos[~walk, 1] = pos[walk, 1][-1]
+    sweep = labels == "sweep"
+    ts = t[sweep] - t[sweep][0]
+    yaw[sweep] = -0.3 * (1 - np.cos(np.pi * ts / 2.0))  # a pan to the right, peak 0.47 rad/s
+    turn = labels == "turn"
+    tt = t[turn] - t[turn][0]
+    yaw[turn] = -0.6 + 0.15 * (1 - np.cos(np.pi * tt / 0.6))  # back to the workspace
+    yaw[np.arange(n) > np.flatnonzero(turn)[-1]] = -0.3
+    neck = np.stack([-0.08 * np.sin(yaw), 0.08 * np.cos(yaw), np.zeros(n)], axis=-1)
+    pos = pos + neck - neck[0]  # the eyes sit 8 cm in front of the neck axis
+    if trailing_walk:
+        away = labels == "walk_away"
+        pos[away, 1] -= 0.8 * (t[away] - t[away][0])
+    pos[:, 2] = 1.6 + 0.015 * np.sin(2 * np.pi * 1.8 * t) * walk  # steps bob the head
+    still = ~walk & ~sweep & ~turn
+    pos[still] += 0.002 * np.sin(2 * np.pi * 0.3 * t[still, None] + rng.uniform(0, 6, 3))
+    rotvec = np.stack([0.004 * np.sin(2 * np.pi * 0.25 * t), np.zeros(n), yaw], axis=-1)
+    T = make_T(Rotation.from_rotvec(rotvec).as_matrix(), pos)
+
+    hands = np.full((n, 2, 3), np.nan)
+    seen = labels != "walk"
+    hands[seen, 1] = pos[seen] + [0.1, 0.4, -0.5]
+    manip_t = np.where(labels == "manip", t - t[labels == "manip"][0], -1.0)
+    reach = (manip_t >= 1.0) & (manip_t < 2.0)  # 0.4 m/s reach
+    hands[reach, 1, 1] += 0.4 * (manip_t[reach] - 1.0)
+    after = manip_t >= 2.0
+    hands[after, 1, 1] += 0.4
+    slow = after & (labels == "manip")  # slow manipulation, 5 cm/s circles
+    hands[slow, 1, 0] += 0.05 / (2 * np.pi * 0.3) * np.sin(2 * np.pi * 0.3 * manip_t[slow])
+    hands[labels == "hold", 1] = hands[np.flatnonzero(labels == "manip")[-1], 1]
+    hands[:, 1] += rng.normal(scale=0.002, size=(n, 3)) * seen[:, None]  # tracker noise
+    return (t * 1e9).astype(np.int64), T, hands, labels, reach
+
+
+def _middle(labels: np.ndarray, name: str, margin: int = 12) -> np.ndarray:
+    idx = np.flatnonzero(labels == name)
+    return idx[margin:-margin]
+
+
+def test_timeline_phases_land_in_their_modes():
+    ts, T, hands, labels, reach = _timeline()
+    modes = detect_phases(ts, T, hands).modes
+    assert (modes[_middle(labels, "walk")] == Mode.FORWARD).all()
+    sweep = _middle(labels, "sweep", 15)
+    assert np.mean(modes[sweep] == Mode.ROTATE) > 0.9
+    manip = np.flatnonzero((labels == "manip") & ~reach)[15:-15]
+    reach_core = np.flatnonzero(reach)[5:-5]
+    assert (modes[reach_core] == Mode.TRANSITION).all()  # the fast reach is demoted
+    kept_manip = np.setdiff1d(manip, np.flatnonzero(reach) + np.arange(-3, 4)[:, None])
+    assert (modes[kept_manip] == Mode.MANIP).all()
+    assert (modes[_middle(labels, "hold", 3)] == Mode.FINISHED).all()
+
+
+def test_kept_frames_are_manipulation_and_hold_only():
+    ts, T, hands, labels, _ = _timeline(seed=1, trailing_walk=True)
+    result = detect_phases(ts, T, hands)
+    kept = np.isin(result.modes, [Mode.MANIP, Mode.FINISHED])
+    assert np.isin(labels[kept], ["manip", "hold"]).all()
+    assert np.mean(kept[labels == "manip"]) > 0.8
+    assert (result.modes[labels == "walk_away"][10:] == Mode.FORWARD).all()
+    assert (result.modes[_middle(labels, "hold", 10)] == Mode.FINISHED).all()
+
+
+def test_episodes_are_the_contiguous_kept_runs():
+    ts, T, hands, _, _ = _timeline(seed=2)
+    result = detect_phases(ts, T, hands)
+    kept = np.isin(result.modes, [Mode.MANIP, Mode.FINISHED])
+    assert result.episodes == runs(kept)
+    assert len(result.episodes) == 2  # manipulation before and after the demoted reach
+    first, last = result.episodes[-1]
+    assert result.modes[last] == Mode.FINISHED and last - first + 1 >= 30
+
+
+def test_short_stop_is_not_manipulation():
+    n = 120
+    ts = (np.arange(n) / FPS * 1e9).astype(np.int64)
+    y = np.cumsum(np.where((np.arange(n) >= 50) & (np.arange(n) < 60), 0.0, 1.0 / FPS))
+    T = make_T(np.tile(np.eye(3), (n, 1, 1)), np.stack([np.zeros(n), y, np.zeros(n)], -1))
+    modes = detect_phases(ts, T, np.full((n, 2, 3), np.nan)).modes
+    assert not np.isin(modes, [Mode.MANIP, Mode.FINISHED]).any()  # a 10-frame pause
+
+
+def test_mode_changes_get_a_transition_buffer():
+    n = 200
+    ts = (np.arange(n) / FPS * 1e9).astype(np.int64)
+    v = np.where(np.arange(n) < 100, 0.5, 0.0)
+    y = np.concatenate([[0.0], np.cumsum(v[:-1] / FPS)])
+    T = make_T(np.tile(np.eye(3), (n, 1, 1)), np.stack([np.zeros(n), y, np.zeros(n)], -1))
+    modes = detect_phases(ts, T, np.full((n, 2, 3), np.nan), PhaseParams()).modes
+    change = int(np.flatnonzero(np.diff((modes == Mode.FORWARD).astype(int)))[0]) + 1
+    assert (modes[change : change + 10] == Mode.TRANSITION).all()
+    assert modes[change - 1] == Mode.FORWARD and modes[change + 10] != Mode.TRANSITION
+
+
+def test_head_speeds_are_metres_and_radians_per_second():
+    n = 60
+    ts = (np.arange(n) / FPS * 1e9).astype(np.int64) + 123_456_789
+    t = np.arange(n) / FPS
+    T = make_T(
+        Rotation.from_rotvec(np.outer(0.2 * t, [0, 0, 1])).as_matrix(),
+        np.outer(0.05 * t, [1, 0, 0]),
+    )
+    v, w = head_speeds(ts, T, smoothing_frames=5)
+    np.testing.assert_allclose(v, 0.05, rtol=1e-6)
+    np.testing.assert_allclose(w, 0.2, rtol=1e-6)
+
+
+def test_non_increasing_timestamps_are_one_clear_error():
+    T = np.tile(np.eye(4), (3, 1, 1))
+    with pytest.raises(StageError, match="strictly increasing"):
+        detect_phases(np.array([0, 10, 10]), T, np.zeros((3, 2, 3)))
