@@ -24,8 +24,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from prefect import get_run_logger, task
-from prefect.cache_policies import NO_CACHE
 from pydantic import BaseModel
 
 from schemas.errors import InvalidRecordingError, UnknownTaskError
@@ -178,14 +176,15 @@ def check_links(entries: dict[str, Path]) -> None:
 
 
 def check_kind(upload: Upload, staging: Path) -> Path:
-    """The path the validator reads: the `.vrs` of an Aria pair or the frames folder."""
+    """The path the validator reads: an Aria pair's `.vrs` (else its MPS folder), or the folder."""
     if upload.kind == "unknown":
         raise InvalidRecordingError(
             staging / upload.name,
             "upload",
             "an Aria pair (<name>.vrs beside mps_<name>_vrs/) or a frames-recording folder",
         )
-    return staging / next(iter(upload.entry_names.values()))
+    present = [staging / n for n in upload.entry_names.values() if (staging / n).exists()]
+    return present[0]  # an Aria pair without its .vrs goes by its MPS folder
 
 
 # --- claims and moves -------------------------------------------------------------------------
@@ -382,15 +381,3 @@ def reconcile(settings: Settings, registry: Registry) -> int:
         known.add(row.id)
         added += 1
     return added
-
-
-@task(cache_policy=NO_CACHE, task_run_name="ingest {upload.task}/{upload.name}")
-def ingest_upload_task(upload: Upload, settings: Settings, registry: Registry) -> IngestResult:
-    result = ingest_upload(upload, settings, registry)
-    logger = get_run_logger()
-    line = f"{result.outcome} {upload.task}/{upload.name}: {result.recording_id or ''}"
-    if result.outcome == "rejected":
-        logger.warning("%s %s", line, result.error)
-    else:
-        logger.info("%s %s", line, result.error or result.path or "")
-    return result
