@@ -138,7 +138,7 @@ def _read_checked_table(path: Path, text_columns: Sequence[str]) -> pd.DataFrame
             continue
         values = table[column]
         if not pd.api.types.is_numeric_dtype(values):
-            values = pd.to_numeric(values, errors="coerce")
+            values = table[column] = pd.to_numeric(values, errors="coerce")
         bad = np.flatnonzero(~np.isfinite(values.to_numpy(np.float64)))
         if len(bad):
             raise InvalidRecordingError(
@@ -184,6 +184,8 @@ def read_trajectory(path: Path) -> Trajectory:
     header = _read_header(path)
     _check_header(path, header, TRAJECTORY_COLUMNS, TRAJECTORY_GEO_COLUMNS)
     table = _read_checked_table(path, text_columns=("graph_uid",))
+    if len(table) < 2:
+        raise InvalidRecordingError(path, "rows", "at least two poses to interpolate between")
     with native_output_captured():
         poses = mps.read_closed_loop_trajectory(str(path))
     _reader_rows(path, poses, len(table))
