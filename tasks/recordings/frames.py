@@ -233,8 +233,16 @@ def write_rgb_timestamps(folder: Path, timestamps_ns: np.ndarray) -> None:
     (folder / RGB_TIMESTAMPS_CSV).write_text("\n".join([RGB_TIMESTAMPS_HEADER, *rows]) + "\n")
 
 
-def write_rgb_video(folder: Path, images: Iterable[np.ndarray], fps: float, crf: int = 18) -> int:
-    """Encode (H, W, 3) uint8 RGB images as H.264 `rgb.mp4`, streaming; returns the frame count."""
+def write_rgb_video(
+    folder: Path,
+    images: Iterable[np.ndarray],
+    fps: float,
+    crf: int = 18,
+    preset: str = "veryfast",
+) -> int:
+    """Encode (H, W, 3) uint8 RGB images as H.264 `rgb.mp4`, streaming; returns the frame count.
+
+    `preset` is libx264's speed/size trade-off (the synthetic generator uses "ultrafast")."""
     folder.mkdir(parents=True, exist_ok=True)
     count = 0
     with av.open(str(folder / RGB_VIDEO), "w") as container:
@@ -244,7 +252,7 @@ def write_rgb_video(folder: Path, images: Iterable[np.ndarray], fps: float, crf:
                 stream = container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1001))
                 stream.height, stream.width = image.shape[:2]
                 stream.pix_fmt = "yuv420p"
-                stream.options = {"crf": str(crf), "preset": "veryfast"}
+                stream.options = {"crf": str(crf), "preset": preset}
             for packet in stream.encode(av.VideoFrame.from_ndarray(image, format="rgb24")):
                 container.mux(packet)
             count += 1
