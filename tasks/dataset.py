@@ -87,6 +87,38 @@ class EpisodeRows:
         return cls(**values)
 
 
+def used_hands(valid: np.ndarray, task_spec: TaskSpec) -> np.ndarray:
+    """(N, 2) hand validity with the arms the task does not use masked (DESIGN.md 4.3)."""
+    return np.asarray(valid, bool) & np.array([hand in task_spec.arms for hand in HANDS])
+
+
+def latch_recording(
+    first_frame: int,
+    gripper: RetargetResult,
+    T_world_objects: np.ndarray,
+    task_spec: TaskSpec,
+    params: RowParams,
+) -> np.ndarray:
+    """(N, M, 4, 4) world object poses per frame: the sweep poses, latched from `first_frame` on.
+
+    One latch runs through the rest of the recording, kept or not, so that an object carried
+    across a dropped transition frame or into a later episode is where the hand left it.
+    """
+    n = len(gripper.valid)
+    hand_valid = used_hands(gripper.valid, task_spec)
+    closed = gripper.grasp_closed & hand_valid
+    latched = latch_objects(
+        gripper.T_world_ee[first_frame:],
+        closed[first_frame:],
+        hand_valid[first_frame:],
+        T_world_objects,
+        params.latch,
+    )
+    poses = np.broadcast_to(T_world_objects, (n, *T_world_objects.shape)).copy()
+    poses[first_frame:] = latched.T_ref_objects
+    return poses
+
+
 def episode_rows(
     first_frame: int,
     last_frame: int,
@@ -95,28 +127,22 @@ def episode_rows(
     gripper: RetargetResult,
     T_world_objects: np.ndarray,
     task_spec: TaskSpec,
-    params: RowParams,
 ) -> EpisodeRows:
     """Rows of frames [first_frame, last_frame] (inclusive) of a decoded recording.
 
-    T_world_objects: (M, 4, 4) the objects' poses from the sweep before the episode, in
-    `task_spec.objects` order. An arm the task does not use counts as absent (DESIGN.md 4.3).
+    T_world_objects: (N, M, 4, 4) latched object poses of every recording frame
+    (`latch_recording`), in `task_spec.objects` order.
     """
     sl = slice(first_frame, last_frame + 1)
     n = last_frame - first_frame + 1
     m = len(task_spec.objects)
-    if T_world_objects.shape != (m, 4, 4):
-        raise StageError(f"rows: object poses {T_world_objects.shape}, expected ({m}, 4, 4)")
+    if T_world_objects.shape[1:] != (m, 4, 4):
+        raise StageError(f"rows: object poses {T_world_objects.shape}, expected (N, {m}, 4, 4)")
     T_world_ref = reference_frame(arrays.T_world_camera, first_frame)
-    used = np.array([hand in task_spec.arms for hand in HANDS])
-    hand_valid = gripper.valid[sl] & used
+    hand_valid = used_hands(gripper.valid[sl], task_spec)
     T_ref_ee = to_ref(T_world_ref, gripper.T_world_ee[sl])
     closed = gripper.grasp_closed[sl] & hand_valid
-
-    latched = latch_objects(
-        T_ref_ee, closed, hand_valid, to_ref(T_world_ref, T_world_objects), params.latch
-    )
-    T_ref_objects = latched.T_ref_objects  # (n, M, 4, 4)
+    T_ref_objects = to_ref(T_world_ref, T_world_objects[sl])  # (n, M, 4, 4)
     object_valid = np.ones((n, m), bool)
     names = [o.name for o in task_spec.objects]
     anchor = names.index(task_spec.anchor)

@@ -308,16 +308,24 @@ class DecodedRecording:
                 row += 1
 
     def iter_images_at(self, indices: Sequence[int]) -> Iterator[np.ndarray]:
-        """Frames at increasing `indices`, decoding only those (one pass over their row groups)."""
-        wanted = sorted(set(int(i) for i in indices))
-        if not wanted:
+        """Frames at `indices`, in that order (a sweep may run backwards in time).
+
+        One pass over the row groups that hold them; only the selected JPEGs are kept.
+        """
+        order = [int(i) for i in indices]
+        if not order:
             return
-        if wanted[0] < 0 or wanted[-1] >= self.num_frames:
+        lo, hi = min(order), max(order)
+        if lo < 0 or hi >= self.num_frames:
             raise StageError(f"decode: frame index out of range 0..{self.num_frames - 1}")
-        keep = set(wanted)
-        for index, data in enumerate(self.iter_jpeg(wanted[0], wanted[-1] + 1), wanted[0]):
-            if index in keep:
-                yield decode_jpeg(data)
+        wanted = set(order)
+        jpegs = {
+            index: data
+            for index, data in enumerate(self.iter_jpeg(lo, hi + 1), lo)
+            if index in wanted
+        }
+        for index in order:
+            yield decode_jpeg(jpegs[index])
 
     def iter_images(self, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
         """Undistorted upright RGB frames (H, W, 3) uint8 of frames [start, stop)."""

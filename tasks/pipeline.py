@@ -36,6 +36,7 @@ from tasks.dataset import (
     SplitParams,
     episode_rows,
     frame_columns,
+    latch_recording,
     split_recordings,
 )
 from tasks.decode import DECODE_VERSION, DecodedRecording, DecodeParams, write_decoded
@@ -159,35 +160,34 @@ def load_retarget(retarget_key: str) -> RetargetResult:
 
 @task(name="objects", cache_policy=OBJECTS.cache_policy)
 def objects_task(decode_key: str, phases_key: str, params: ObjectStageParams) -> str:
-    """Object world poses from the sweep before each episode (they move between episodes)."""
+    """Object world poses from the scene sweep before the first manipulation frame (E.1)."""
 
     def write(folder: Path) -> None:
         decoded = load_decoded(decode_key)
         arrays = decoded.arrays
-        poses, report = [], []
-        for first, _ in load_phases(phases_key).episodes:
-            sweep = select_sweep_frames(
-                arrays.timestamps_ns, arrays.T_world_camera, first, params.objects.sweep
-            )
-            estimates = localize_objects(
-                decoded.iter_images_at(sweep),
-                decoded.camera.K,
-                arrays.T_world_camera[sweep],
-                params.task_spec,
-                params.objects,
-            )
-            poses.append(np.stack([e.T_world_obj for e in estimates]))
-            report.append(
-                {
-                    e.name: {
-                        "reprojection_error_px": e.reprojection_error_px,
-                        "num_views": e.num_views,
-                        "num_points": len(e.points_world),
-                    }
-                    for e in estimates
-                }
-            )
-        np.savez(folder / "objects.npz", T_world_objects=np.stack(poses))
+        first = load_phases(phases_key).episodes[0][0]
+        sweep = select_sweep_frames(
+            arrays.timestamps_ns, arrays.T_world_camera, first, params.objects.sweep
+        )
+        estimates = localize_objects(
+            decoded.iter_images_at(sweep),
+            decoded.camera.K,
+            arrays.T_world_camera[sweep],
+            params.task_spec,
+            params.objects,
+        )
+        np.savez(
+            folder / "objects.npz", T_world_objects=np.stack([e.T_world_obj for e in estimates])
+        )
+        report = {
+            e.name: {
+                "position_world": e.T_world_obj[:3, 3].tolist(),
+                "reprojection_error_px": e.reprojection_error_px,
+                "num_views": e.num_views,
+                "num_points": len(e.points_world),
+            }
+            for e in estimates
+        }
         (folder / "objects.json").write_text(json.dumps(report, indent=2))
 
     key = OBJECTS.key(params, decode_key=decode_key, phases_key=phases_key)
@@ -195,7 +195,7 @@ def objects_task(decode_key: str, phases_key: str, params: ObjectStageParams) ->
 
 
 def load_object_poses(objects_key: str) -> np.ndarray:
-    """(E, M, 4, 4) world poses per episode and object (task-spec order)."""
+    """(M, 4, 4) world poses of the task's objects (task-spec order) at the sweep."""
     with np.load(artefact_path(OBJECTS, objects_key) / "objects.npz") as data:
         return data["T_world_objects"]
 
@@ -210,17 +210,19 @@ def rows_task(
     def write(folder: Path) -> None:
         decoded = load_decoded(decode_key)
         gripper = load_retarget(retarget_key)
-        T_world_objects = load_object_poses(objects_key)
-        for i, (first, last) in enumerate(load_phases(phases_key).episodes):
+        episodes = load_phases(phases_key).episodes
+        T_world_objects = latch_recording(
+            episodes[0][0], gripper, load_object_poses(objects_key), params.task_spec, params.rows
+        )
+        for i, (first, last) in enumerate(episodes):
             rows = episode_rows(
                 first,
                 last,
                 decoded.arrays,
                 decoded.camera,
                 gripper,
-                T_world_objects[i],
+                T_world_objects,
                 params.task_spec,
-                params.rows,
             )
             rows.save(folder / f"episode-{i:04d}.npz")
 
