@@ -142,6 +142,8 @@ def test_trajectory_writer_round_trips_through_projectaria(
     read = np.stack([p.transform_world_device.to_matrix() for p in poses])
     np.testing.assert_allclose(read[:, :3, 3], T[:, :3, 3], atol=1e-6)  # %.6f metres
     assert rotation_angle(read[:, :3, :3], T[:, :3, :3]).max() < 1e-7
+    # Our reader takes the values from the checked table: the same numbers projectaria parses.
+    np.testing.assert_allclose(read_trajectory(path).T_world_device, read, atol=1e-12)
     assert [p.tracking_timestamp.total_seconds() * 1e6 for p in poses] == pytest.approx(t_us)
     assert poses[0].utc_timestamp.total_seconds() * 1e9 == pytest.approx(5 + t_us[0] * 1000)
     assert poses[0].quality_score == 0.5
