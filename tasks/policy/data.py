@@ -1,0 +1,451 @@
+"""Training data from a Parquet dataset (DESIGN.md 4.4–4.5): batches of observations, action
+chunks and auxiliary targets, with the augmentations of appendix F.1.
+
+The per-frame columns are read once into contiguous arrays (images stay JPEG bytes in one
+buffer); chunks of K future frames and look-ahead targets are sliced per batch with validity
+masks at episode ends. Workers (torch DataLoader, fork) decode and augment whole batches with
+OpenCV on uint8 images. A batch's randomness comes from (run seed, epoch, batch index) only,
+so every epoch sees fresh augmentations and a resumed run sees the same batches.
+
+Normalisation: hand and anchor positions by the dataset's mean/std (stats.json); 6D rotations,
+grasp, ICT tokens (translations already divided by 0.5 m) and 2D keypoints (already in [0, 1])
+are kept as they are.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import torch
+
+from schemas.constants import (
+    ACTION_DIM,
+    ACTION_GRASP,
+    ACTION_POS,
+    ACTION_ROT,
+    CHUNK_SIZE,
+    MAX_ENTITIES,
+    MAX_OBJECTS,
+    NUM_TRACE_KEYPOINTS,
+    POLICY_IMAGE_HEIGHT,
+    POLICY_IMAGE_WIDTH,
+    POSE9,
+    TOKEN_DIM,
+)
+from schemas.errors import HumanEgoError
+from storage.datasets import open_dataset
+from tasks.policy.config import AugmentConfig
+
+ANCHOR_KEYPOINT = 2  # keypoints_2d order: left gripper, right gripper, anchor object
+POS_DIMS = np.r_[ACTION_POS[0], ACTION_POS[1]]  # (6,) position dims of the 20-D action
+ROT_DIMS = np.r_[ACTION_ROT[0], ACTION_ROT[1]]  # (12,)
+GRASP_DIMS = np.array(ACTION_GRASP)  # (2,)
+_STD_FLOOR_M = 1e-3  # a constant feature must not blow up the normalisation
+
+
+@dataclass(frozen=True)
+class Normalizer:
+    """Position normalisation of actions (per hand) and of the anchor object's pose."""
+
+    hand_pos_mean: np.ndarray  # (2, 3) metres, REF
+    hand_pos_std: np.ndarray  # (2, 3)
+    anchor_pos_mean: np.ndarray  # (3,)
+    anchor_pos_std: np.ndarray  # (3,)
+
+    @classmethod
+    def from_stats(cls, stats: dict, file: Path | str = "stats.json") -> Normalizer:
+        try:
+            action_mean = np.asarray(stats["action"]["mean"], np.float32).ravel()
+            action_std = np.asarray(stats["action"]["std"], np.float32).ravel()
+            objects = stats["observation.object_poses"]
+            object_mean = np.asarray(objects["mean"], np.float32).ravel()
+            object_std = np.asarray(objects["std"], np.float32).ravel()
+        except KeyError as missing:
+            raise HumanEgoError(f"{file}: {missing}: missing (mean and std expected)") from None
+        if action_mean.shape != (ACTION_DIM,) or object_mean.shape != (MAX_OBJECTS * POSE9,):
+            raise HumanEgoError(f"{file}: action/object_poses stats: wrong length")
+        return cls(
+            hand_pos_mean=action_mean[POS_DIMS].reshape(2, 3),
+            hand_pos_std=np.maximum(action_std[POS_DIMS], _STD_FLOOR_M).reshape(2, 3),
+            anchor_pos_mean=object_mean[:3],
+            anchor_pos_std=np.maximum(object_std[:3], _STD_FLOOR_M),
+        )
+
+    def to_json(self) -> dict[str, list]:
+        return {k: getattr(self, k).tolist() for k in self.__dataclass_fields__}
+
+    @classmethod
+    def from_json(cls, data: dict[str, list]) -> Normalizer:
+        return cls(**{k: np.asarray(v, np.float32) for k, v in data.items()})
+
+    def normalise_actions(self, action: np.ndarray) -> np.ndarray:
+        """(..., 20) REF actions -> positions standardised, rotations and grasp unchanged."""
+        out = action.copy()
+        out[..., POS_DIMS] = (action[..., POS_DIMS] - self.hand_pos_mean.ravel()) / (
+            self.hand_pos_std.ravel()
+        )
+        return out
+
+    def denormalise_actions(self, action: np.ndarray) -> np.ndarray:
+        out = action.copy()
+        out[..., POS_DIMS] = action[..., POS_DIMS] * self.hand_pos_std.ravel() + (
+            self.hand_pos_mean.ravel()
+        )
+        return out
+
+
+@dataclass
+class PolicyData:
+    """The per-frame columns of one dataset, as contiguous arrays sorted by `index`."""
+
+    ict: np.ndarray  # (N, E, 29) float32 tokens
+    ict_mask: np.ndarray  # (N, E) bool
+    action: np.ndarray  # (N, 20) float32, REF metres / 6D / grasp {0, 1}
+    action_mask: np.ndarray  # (N, 20) bool
+    anchor_pose: np.ndarray  # (N, 9) float32, the anchor object's pose in REF
+    anchor_mask: np.ndarray  # (N,) bool
+    keypoints_2d: np.ndarray  # (N, 3, 2) float32 normalised image coordinates
+    keypoints_mask: np.ndarray  # (N, 3) bool
+    jpeg: np.ndarray  # (total,) uint8, all JPEG bytes back to back
+    jpeg_offsets: np.ndarray  # (N + 1,) int64
+    episode_end: np.ndarray  # (N,) int64: one past the last row of the frame's episode
+    is_val: np.ndarray  # (N,) bool: the frame's episode is in the validation split
+    stats: dict
+    dataset_id: str
+
+    def __len__(self) -> int:
+        return len(self.action)
+
+    def frames(self, split: str) -> np.ndarray:
+        """Row indices of the frames of the `train` or `val` episodes."""
+        rows = np.flatnonzero(self.is_val if split == "val" else ~self.is_val)
+        if len(rows) == 0:
+            raise HumanEgoError(f"dataset {self.dataset_id}: split {split!r}: no episodes")
+        return rows
+
+
+def _fixed(table: pa.Table, name: str, shape: tuple[int, ...], dtype: type) -> np.ndarray:
+    column = table.column(name).combine_chunks()
+    values = column.flatten().to_numpy(zero_copy_only=False)
+    return values.astype(dtype, copy=False).reshape(len(table), *shape)
+
+
+def _binary(column: pa.ChunkedArray) -> tuple[np.ndarray, np.ndarray]:
+    array = column.combine_chunks()
+    if array.null_count:
+        raise HumanEgoError("frames: column 'observation.image': null image (JPEG expected)")
+    offsets_buf, data_buf = array.buffers()[1:3]
+    width = np.int64 if pa.types.is_large_binary(array.type) else np.int32
+    offsets = np.frombuffer(offsets_buf, width)[array.offset : array.offset + len(array) + 1]
+    return np.frombuffer(data_buf, np.uint8), offsets.astype(np.int64)
+
+
+def load_policy_data(dataset_dir: Path) -> PolicyData:
+    """Read a dataset's frames (schema-checked by `open_dataset`) once into `PolicyData`."""
+    dataset = open_dataset(dataset_dir)
+    frames = dataset.frames.to_table().sort_by("index")
+    episodes = dataset.episodes.to_pydict()
+    episode_index = frames.column("episode_index").to_numpy()
+    n = len(episode_index)
+    if n and np.any(np.diff(episode_index) < 0):
+        raise HumanEgoError(f"{dataset_dir}: frames: episodes not contiguous in `index` order")
+    boundaries = np.flatnonzero(np.diff(episode_index)) + 1
+    ends = np.append(boundaries, n)
+    starts = np.insert(boundaries, 0, 0)
+    episode_end = np.repeat(ends, ends - starts).astype(np.int64)
+    split_of = dict(zip(episodes["episode_index"], episodes["split"], strict=True))
+    missing = set(np.unique(episode_index).tolist()) - split_of.keys()
+    if missing:
+        raise HumanEgoError(f"{dataset_dir}/episodes.parquet: episodes {sorted(missing)} missing")
+    is_val = np.array([split_of[e] == "val" for e in episode_index], bool)
+
+    jpeg, offsets = _binary(frames.column("observation.image"))
+    objects = _fixed(frames, "observation.object_poses", (MAX_OBJECTS, POSE9), np.float32)
+    return PolicyData(
+        ict=_fixed(frames, "observation.ict", (MAX_ENTITIES, TOKEN_DIM), np.float32),
+        ict_mask=_fixed(frames, "observation.ict_mask", (MAX_ENTITIES,), bool),
+        action=_fixed(frames, "action", (ACTION_DIM,), np.float32),
+        action_mask=_fixed(frames, "action_mask", (ACTION_DIM,), bool),
+        anchor_pose=np.ascontiguousarray(objects[:, 0]),
+        anchor_mask=_fixed(frames, "observation.object_mask", (MAX_OBJECTS,), bool)[:, 0].copy(),
+        keypoints_2d=_fixed(
+            frames, "observation.keypoints_2d", (NUM_TRACE_KEYPOINTS, 2), np.float32
+        ),
+        keypoints_mask=_fixed(
+            frames, "observation.keypoints_2d_mask", (NUM_TRACE_KEYPOINTS,), bool
+        ),
+        jpeg=jpeg,
+        jpeg_offsets=offsets,
+        episode_end=episode_end,
+        is_val=is_val,
+        stats={
+            k: {s: np.asarray(v).tolist() for s, v in d.items()} for k, d in dataset.stats.items()
+        },
+        dataset_id=dataset.info.id,
+    )
+
+
+# --- augmentation helpers (uint8 images, one sample at a time inside a worker) ---------------
+
+
+def decode_jpeg(data: PolicyData, row: int) -> np.ndarray:
+    buf = data.jpeg[data.jpeg_offsets[row] : data.jpeg_offsets[row + 1]]
+    image = cv2.imdecode(buf, cv2.IMREAD_COLOR_RGB)
+    if image is None or image.shape != (POLICY_IMAGE_HEIGHT, POLICY_IMAGE_WIDTH, 3):
+        raise HumanEgoError(f"frame row {row}: observation.image: 240x320 RGB JPEG expected")
+    return image
+
+
+_NOISE_OFFSET = 32
+_NOISE_BANK: dict[float, np.ndarray] = {}
+
+
+def _noise_bank(sigma: float) -> np.ndarray:
+    """Fixed Gaussian noise (uint8, offset by 32), twice the frame size; random windows of it
+    are added, then the offset subtracted: two saturating uint8 ops instead of float noise."""
+    if sigma not in _NOISE_BANK:
+        rng = np.random.default_rng(12345)
+        shape = (2 * POLICY_IMAGE_HEIGHT, 2 * POLICY_IMAGE_WIDTH, 3)
+        noise = rng.standard_normal(shape) * sigma * 255 + _NOISE_OFFSET
+        _NOISE_BANK[sigma] = np.clip(noise.round(), 0, 2 * _NOISE_OFFSET).astype(np.uint8)
+    return _NOISE_BANK[sigma]
+
+
+def random_crop_box(rng: np.random.Generator, cfg: AugmentConfig) -> tuple[int, int, int, int]:
+    """(x0, y0, w, h) in whole pixels of a random resized crop, or the full frame."""
+    H, W = POLICY_IMAGE_HEIGHT, POLICY_IMAGE_WIDTH
+    if rng.random() >= cfg.crop_p:
+        return (0, 0, W, H)
+    scale = rng.uniform(*cfg.crop_scale)
+    ratio = math.exp(rng.uniform(math.log(cfg.crop_ratio[0]), math.log(cfg.crop_ratio[1])))
+    w = min(round(W * math.sqrt(scale * ratio)), W)
+    h = min(round(H * math.sqrt(scale / ratio)), H)
+    return (int(rng.integers(0, W - w + 1)), int(rng.integers(0, H - h + 1)), w, h)
+
+
+def crop_image(image: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
+    """The box resized back to the full frame (pixel-area convention, as `crop_points`)."""
+    x0, y0, w, h = box
+    H, W = image.shape[:2]
+    if (w, h) == (W, H):
+        return image
+    return cv2.resize(image[y0 : y0 + h, x0 : x0 + w], (W, H), interpolation=cv2.INTER_LINEAR)
+
+
+def crop_points(uv: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
+    """Normalised image coordinates (..., 2) after `crop_image` with the same box."""
+    x0, y0, w, h = box
+    W, H = POLICY_IMAGE_WIDTH, POLICY_IMAGE_HEIGHT
+    u = (uv[..., 0] * W - x0) / w
+    v = (uv[..., 1] * H - y0) / h
+    return np.stack([u, v], axis=-1).astype(np.float32)
+
+
+_GRAY = np.array([0.299, 0.587, 0.114], np.float32)
+
+
+def _colour_matrix(hue_deg: float, saturation: float) -> np.ndarray:
+    """(3, 3) RGB matrix: hue rotation about the gray axis, saturation scaling away from it.
+    A linear stand-in for HSV jitter at a fraction of two colour-space conversions."""
+    gray = np.tile(_GRAY, (3, 1))
+    a = math.radians(hue_deg)
+    axis = np.ones(3) / math.sqrt(3.0)
+    cross = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    rot = math.cos(a) * np.eye(3) + math.sin(a) * cross + (1 - math.cos(a)) * np.outer(axis, axis)
+    return (gray + saturation * (rot - gray)).astype(np.float32)
+
+
+def photometric(image: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
+    """Brightness, contrast, gamma (one LUT), hue and saturation, pixel noise; grayscale."""
+    if rng.random() < cfg.photometric_p:
+        level = np.arange(256, dtype=np.float32) / 255.0
+        gamma = 1.0 + rng.uniform(-cfg.gamma, cfg.gamma)
+        contrast = 1.0 + rng.uniform(-cfg.contrast, cfg.contrast)
+        brightness = rng.uniform(-cfg.brightness, cfg.brightness)
+        level = (level**gamma - 0.5) * contrast + 0.5 + brightness
+        image = cv2.LUT(image, np.clip(level * 255.0 + 0.5, 0, 255).astype(np.uint8))
+        hue = rng.uniform(-cfg.hue_deg, cfg.hue_deg)
+        image = cv2.transform(image, _colour_matrix(hue, rng.uniform(*cfg.saturation)))
+        if cfg.pixel_noise > 0:
+            bank = _noise_bank(cfg.pixel_noise)
+            dy = int(rng.integers(0, POLICY_IMAGE_HEIGHT))
+            dx = int(rng.integers(0, POLICY_IMAGE_WIDTH))
+            window = bank[dy : dy + POLICY_IMAGE_HEIGHT, dx : dx + POLICY_IMAGE_WIDTH]
+            image = cv2.subtract(cv2.add(image, window), _NOISE_OFFSET)
+    if rng.random() < cfg.grayscale_p:
+        image = cv2.cvtColor(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), cv2.COLOR_GRAY2RGB)
+    return image
+
+
+def blur_and_erase(image: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
+    if rng.random() < cfg.blur_p:
+        image = cv2.GaussianBlur(image, (cfg.blur_kernel, cfg.blur_kernel), 0)
+    if rng.random() < cfg.erase_p:
+        image = image.copy() if not image.flags.writeable else image
+        H, W = image.shape[:2]
+        for _ in range(int(rng.integers(cfg.erase_holes[0], cfg.erase_holes[1] + 1))):
+            area = rng.uniform(*cfg.erase_area) * H * W
+            aspect = math.exp(rng.uniform(math.log(0.5), math.log(2.0)))
+            h = min(int(math.sqrt(area / aspect)), H)
+            w = min(int(math.sqrt(area * aspect)), W)
+            y, x = int(rng.integers(0, H - h + 1)), int(rng.integers(0, W - w + 1))
+            image[y : y + h, x : x + w] = 0
+    return image
+
+
+def _small_rotations(rng: np.random.Generator, shape: tuple[int, ...], sigma_rad: float):
+    """(..., 3, 3) rotations about random axes by N(0, sigma) angles (Rodrigues)."""
+    w = rng.standard_normal((*shape, 3)) * (sigma_rad / math.sqrt(3.0))
+    theta = np.linalg.norm(w, axis=-1, keepdims=True)[..., None]
+    k = w / np.maximum(np.linalg.norm(w, axis=-1, keepdims=True), 1e-12)
+    K = np.zeros((*shape, 3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -k[..., 2], k[..., 1], -k[..., 0]
+    K = K - np.swapaxes(K, -1, -2)
+    return np.eye(3) + np.sin(theta) * K + (1 - np.cos(theta)) * (K @ K)
+
+
+# --- batches ----------------------------------------------------------------------------------
+
+
+def make_batch(
+    data: PolicyData,
+    norm: Normalizer,
+    frames: np.ndarray,
+    rng: np.random.Generator | None,
+    cfg: AugmentConfig,
+    horizon: int = CHUNK_SIZE,
+) -> dict[str, np.ndarray]:
+    """Observations at `frames` (B,) with their K-step targets and masks; augmented if `rng`."""
+    augment = rng is not None and cfg.enabled
+    B = len(frames)
+    end = data.episode_end[frames][:, None]  # (B, 1)
+    ahead = frames[:, None] + np.arange(horizon + 1)  # (B, K+1): t .. t+K
+    valid = ahead < end
+    rows = np.minimum(ahead, end - 1)
+    # Sub-step interpolation (appendix F.1 iii): blend each frame with its successor.
+    alpha = np.zeros(B, np.float32)
+    if augment:
+        alpha = np.where(rng.random(B) < cfg.substep_p, rng.random(B), 0.0).astype(np.float32)
+    nxt = np.where(alpha[:, None] > 0, np.minimum(rows + 1, end - 1), rows)
+
+    def blend(x: np.ndarray) -> np.ndarray:
+        a = alpha.reshape(B, *([1] * (x.ndim)))
+        return (1 - a) * x[rows] + a * x[nxt]
+
+    def both(m: np.ndarray) -> np.ndarray:
+        return m[rows] & m[nxt]
+
+    K = horizon
+    action = blend(data.action)[:, :K]  # (B, K, 20)
+    nearer = np.where(alpha[:, None] >= 0.5, nxt, rows)[:, :K]
+    action[..., GRASP_DIMS] = data.action[nearer][..., GRASP_DIMS]  # grasp stays binary
+    action_mask = both(data.action_mask)[:, :K] & valid[:, :K, None]
+    ict_all = blend(data.ict)  # (B, K+1, E, 29)
+    ict_mask_all = both(data.ict_mask)
+    ict, ict_mask = ict_all[:, 0], ict_mask_all[:, 0]
+    kp = blend(data.keypoints_2d)  # (B, K+1, 3, 2)
+    kp_mask = both(data.keypoints_mask)
+    anchor = blend(data.anchor_pose)[:, :K]  # (B, K, 9)
+    anchor_mask = both(data.anchor_mask)[:, :K] & valid[:, :K]
+
+    if augment:
+        # Target noise (appendix F.1 ii): 1 mm on positions, 0.5 degrees on rotations.
+        action[..., POS_DIMS] += rng.standard_normal((B, K, 6)) * cfg.target_pos_noise_m
+        R = _small_rotations(rng, (B, K, 2), math.radians(cfg.target_rot_noise_deg))
+        cols = action[..., ROT_DIMS].reshape(B, K, 2, 2, 3)  # hand, column, xyz
+        action[..., ROT_DIMS] = np.einsum("bkhij,bkhcj->bkhci", R, cols).reshape(B, K, 12)
+        # State-noise injection on the hand tokens (appendix F.1 "Additional tricks").
+        hands = ict[:, :2].copy()
+        for block in (slice(1, 4), slice(10, 13), slice(19, 22)):
+            hands[..., block] += rng.standard_normal(hands[..., block].shape) * cfg.state_noise_pos
+        for block in (slice(4, 10), slice(13, 19), slice(22, 28)):
+            hands[..., block] += rng.standard_normal(hands[..., block].shape) * cfg.state_noise_rot
+        hands[..., 28] += rng.standard_normal(hands[..., 28].shape) * cfg.state_noise_grasp
+        ict[:, :2] = np.where(ict_mask[:, :2, None], hands, ict[:, :2])
+
+    images = np.empty((B, POLICY_IMAGE_HEIGHT, POLICY_IMAGE_WIDTH, 3), np.uint8)
+    for i, row in enumerate(frames):
+        image = decode_jpeg(data, int(row))
+        if augment:
+            box = random_crop_box(rng, cfg)
+            image = blur_and_erase(photometric(crop_image(image, box), rng, cfg), rng, cfg)
+            kp[i] = crop_points(kp[i], box)  # the 2D targets move with the image
+        images[i] = image
+
+    anchor[..., :3] = (anchor[..., :3] - norm.anchor_pos_mean) / norm.anchor_pos_std
+    return {
+        "image": images,
+        "ict": ict.astype(np.float32),
+        "ict_mask": ict_mask,
+        "anchor_uv": kp[:, 0, ANCHOR_KEYPOINT].astype(np.float32),
+        "anchor_uv_mask": kp_mask[:, 0, ANCHOR_KEYPOINT],
+        "action": norm.normalise_actions(action).astype(np.float32),
+        "action_mask": action_mask,
+        "object_motion": anchor.astype(np.float32),
+        "object_motion_mask": anchor_mask,
+        "trace_2d": kp[:, :K].astype(np.float32),
+        "trace_2d_mask": kp_mask[:, :K] & valid[:, :K, None],
+        # Latent consistency: the hand tokens K steps ahead.
+        "future_hands": ict_all[:, K, :2].astype(np.float32),
+        "future_hands_mask": ict_mask_all[:, K, :2] & valid[:, K, None],
+    }
+
+
+class EpochBatches(torch.utils.data.Dataset):
+    """Item b = batch b of an epoch: its frames and randomness depend on (seed, epoch, b) only."""
+
+    def __init__(
+        self,
+        data: PolicyData,
+        norm: Normalizer,
+        frames: np.ndarray,
+        batch_size: int,
+        cfg: AugmentConfig,
+        seed: int,
+        epoch: int,
+        train: bool,
+    ) -> None:
+        self.data, self.norm, self.cfg = data, norm, cfg
+        self.seed, self.epoch, self.train = seed, epoch, train
+        order = np.random.default_rng([seed, epoch]).permutation(frames) if train else frames
+        count = len(order) // batch_size if train else math.ceil(len(order) / batch_size)
+        self.batches = [order[b * batch_size : (b + 1) * batch_size] for b in range(count)]
+
+    def __len__(self) -> int:
+        return len(self.batches)
+
+    def __getitem__(self, b: int) -> dict[str, torch.Tensor]:
+        rng = np.random.default_rng([self.seed, self.epoch, b]) if self.train else None
+        batch = make_batch(self.data, self.norm, self.batches[b], rng, self.cfg)
+        return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in batch.items()}
+
+
+def _init_worker(_: int) -> None:
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)
+
+
+def make_loader(batches: EpochBatches, num_workers: int, start: int = 0):
+    """Batches `start`, `start + 1`, ... of an epoch, decoded in `num_workers` processes."""
+    return torch.utils.data.DataLoader(
+        batches,
+        batch_size=None,
+        sampler=range(start, len(batches)),
+        num_workers=num_workers,
+        worker_init_fn=_init_worker if num_workers else None,
+        prefetch_factor=4 if num_workers else None,
+        multiprocessing_context="fork" if num_workers else None,
+    )
+
+
+def validation_frames(data: PolicyData, max_samples: int) -> np.ndarray:
+    """Evenly spaced validation frames (all of them when there are few)."""
+    frames = data.frames("val")
+    if len(frames) <= max_samples:
+        return frames
+    return frames[np.linspace(0, len(frames) - 1, max_samples).round().astype(int)]

@@ -1,0 +1,127 @@
+"""The inference API the robot controller calls (appendix G.3):
+
+    policy = Policy.load(run_dir_or_checkpoint)
+    chunk = policy.plan(Observation(image=rgb, ict=tokens, ict_mask=mask, anchor_uv=uv))
+
+One plan encodes the observation once and integrates 20 Euler steps from a noise sample drawn
+once at load time (fixed seed). Positions are denormalised to REF metres, rotations decoded by
+normalise-then-Gram–Schmidt, and the grasp is the sampled grasp channel itself, in the {0, 1}
+space it was trained in; `closed` applies the 0.6 threshold to that same value.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from schemas.constants import (
+    ACTION_DIM,
+    MAX_ENTITIES,
+    POLICY_IMAGE_HEIGHT,
+    POLICY_IMAGE_WIDTH,
+    TOKEN_DIM,
+)
+from schemas.errors import HumanEgoError
+from schemas.geometry import matrix_from_rot6d
+from tasks.policy.checkpoint import checkpoint_dir, load_weights, read_state
+from tasks.policy.config import PolicyConfig
+from tasks.policy.data import Normalizer
+from tasks.policy.flow_matching import sample_chunk
+from tasks.policy.model import Context, PolicyModel
+
+PLAN_NOISE_SEED = 0
+
+
+@dataclass(frozen=True)
+class Observation:
+    image: np.ndarray  # (240, 320, 3) uint8 RGB, the policy image
+    ict: np.ndarray  # (MAX_ENTITIES, 29) float32 ICT tokens
+    ict_mask: np.ndarray  # (MAX_ENTITIES,) bool
+    anchor_uv: np.ndarray | None = None  # (2,) normalised image coords of the anchor, if seen
+
+
+@dataclass(frozen=True)
+class ActionChunk:
+    positions: np.ndarray  # (K, 2, 3) metres in REF, left hand first
+    rotations: np.ndarray  # (K, 2, 3, 3) in REF
+    grasp: np.ndarray  # (K, 2) predicted grasp value, 0 open .. 1 closed (clipped)
+    closed: np.ndarray  # (K, 2) bool: grasp > threshold
+    hand_mask: np.ndarray  # (2,) bool: the hand's token was present (absent arms hold home)
+
+
+def _check(name: str, value: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    value = np.asarray(value)
+    if value.shape != shape:
+        raise HumanEgoError(f"observation: {name}: expected shape {shape}, got {value.shape}")
+    return value
+
+
+class Policy:
+    """A trained policy with its EMA weights, normalisation and fixed plan noise."""
+
+    def __init__(
+        self, model: PolicyModel, config: PolicyConfig, norm: Normalizer, device: torch.device
+    ) -> None:
+        self.model = model.eval().to(device)
+        self.config, self.norm, self.device = config, norm, device
+        generator = torch.Generator().manual_seed(PLAN_NOISE_SEED)
+        self.noise = torch.randn(1, model.horizon, ACTION_DIM, generator=generator).to(device)
+
+    @classmethod
+    def load(cls, path: Path | str, device: str | torch.device = "cpu") -> Policy:
+        """Load a run folder or checkpoint folder (the EMA weights)."""
+        folder = checkpoint_dir(Path(path))
+        state = read_state(folder)
+        config = PolicyConfig.model_validate(state["config"])
+        model = PolicyModel(config.model)
+        model.load_state_dict(load_weights(folder, "ema"))
+        return cls(model, config, Normalizer.from_json(state["normalizer"]), torch.device(device))
+
+    def inputs(self, obs: Observation) -> dict[str, torch.Tensor]:
+        """The model's input batch of one observation, validated."""
+        image = _check("image", obs.image, (POLICY_IMAGE_HEIGHT, POLICY_IMAGE_WIDTH, 3))
+        if image.dtype != np.uint8:
+            raise HumanEgoError(f"observation: image: expected uint8 RGB, got {image.dtype}")
+        ict = _check("ict", obs.ict, (MAX_ENTITIES, TOKEN_DIM)).astype(np.float32)
+        mask = _check("ict_mask", obs.ict_mask, (MAX_ENTITIES,)).astype(bool)
+        if not np.isfinite(ict[mask]).all():
+            raise HumanEgoError("observation: ict: non-finite values in a valid token")
+        uv = (
+            np.zeros(2, np.float32)
+            if obs.anchor_uv is None
+            else _check("anchor_uv", obs.anchor_uv, (2,))
+        )
+        batch = {
+            "image": torch.from_numpy(np.ascontiguousarray(image))[None],
+            "ict": torch.from_numpy(ict)[None],
+            "ict_mask": torch.from_numpy(mask)[None],
+            "anchor_uv": torch.from_numpy(np.asarray(uv, np.float32))[None],
+            "anchor_uv_mask": torch.tensor([obs.anchor_uv is not None]),
+        }
+        return {k: v.to(self.device) for k, v in batch.items()}
+
+    @torch.no_grad()
+    def encode(self, obs: Observation) -> Context:
+        return self.model.encode_context(self.inputs(obs))
+
+    @torch.no_grad()
+    def plan(self, obs: Observation) -> ActionChunk:
+        """One K = 50 step bimanual action chunk for the observation."""
+        ctx = self.encode(obs)
+        chunk = sample_chunk(self.model, ctx, self.noise, self.config.train.euler_steps)
+        return self.decode(chunk[0].float().cpu().numpy(), np.asarray(obs.ict_mask[:2], bool))
+
+    def decode(self, chunk: np.ndarray, hand_mask: np.ndarray) -> ActionChunk:
+        """(K, 20) normalised chunk -> REF positions, rotations, grasp values and flags."""
+        actions = self.norm.denormalise_actions(chunk).reshape(-1, 2, 10)
+        grasp = np.clip(actions[..., 9], 0.0, 1.0)
+        return ActionChunk(
+            positions=actions[..., :3].astype(np.float64),
+            rotations=matrix_from_rot6d(actions[..., 3:9]),
+            grasp=grasp,
+            closed=grasp > self.config.train.grasp_threshold,
+            hand_mask=hand_mask,
+        )

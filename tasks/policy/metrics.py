@@ -1,0 +1,40 @@
+"""Offline metrics on action chunks (issue acceptance): position error in mm (mean distance
+over the chunk's valid steps and hands), rotation error in degrees (geodesic), grasp F1."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from schemas.geometry import matrix_from_rot6d, rotation_angle
+from tasks.policy.data import GRASP_DIMS
+
+_HAND_POS = (slice(0, 3), slice(10, 13))
+_HAND_ROT = (slice(3, 9), slice(13, 19))
+
+
+def chunk_metrics(
+    pred: np.ndarray, true: np.ndarray, mask: np.ndarray, grasp_threshold: float = 0.6
+) -> dict[str, float]:
+    """pred, true: (N, K, 20) denormalised REF actions; mask: (N, K, 20) bool."""
+    pos_err, rot_err = [], []
+    for hand in range(2):
+        valid = mask[..., _HAND_POS[hand]].all(-1)
+        d = np.linalg.norm(pred[..., _HAND_POS[hand]] - true[..., _HAND_POS[hand]], axis=-1)
+        pos_err.append(d[valid])
+        angle = rotation_angle(
+            matrix_from_rot6d(pred[..., _HAND_ROT[hand]]),
+            matrix_from_rot6d(true[..., _HAND_ROT[hand]]),
+        )
+        rot_err.append(angle[mask[..., _HAND_ROT[hand]].all(-1)])
+    valid_grasp = mask[..., GRASP_DIMS]
+    closed_pred = pred[..., GRASP_DIMS][valid_grasp] > grasp_threshold
+    closed_true = true[..., GRASP_DIMS][valid_grasp] > 0.5
+    tp = int(np.sum(closed_pred & closed_true))
+    fp = int(np.sum(closed_pred & ~closed_true))
+    fn = int(np.sum(~closed_pred & closed_true))
+    pos, rot = np.concatenate(pos_err), np.concatenate(rot_err)
+    return {
+        "position_error_mm": float(pos.mean() * 1000) if len(pos) else float("nan"),
+        "rotation_error_deg": float(np.degrees(rot.mean())) if len(rot) else float("nan"),
+        "grasp_f1": 1.0 if tp + fp + fn == 0 else 2 * tp / (2 * tp + fp + fn),
+    }

@@ -1,0 +1,237 @@
+"""The training loop (appendix F.1 "Optimization recipe"): AdamW, linear warm-up then cosine
+decay to a floor, gradient clipping, an EMA of the weights (evaluated and saved), bf16 autocast
+on CUDA and fp32 on CPU; a checkpoint with offline validation metrics at every epoch end.
+
+Reproducible and resumable: the batches of step s depend only on (seed, epoch, batch index),
+and the torch RNG (flow noise, flow times, dropout) is reseeded from (seed, step) before every
+step, so a run resumed from a checkpoint takes exactly the steps an uninterrupted run takes.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import math
+import subprocess
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from importlib.metadata import version
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from schemas.errors import HumanEgoError
+from tasks.policy.checkpoint import CHECKPOINT, STATE, load_training_state, save_checkpoint
+from tasks.policy.config import PolicyConfig
+from tasks.policy.data import (
+    EpochBatches,
+    Normalizer,
+    PolicyData,
+    load_policy_data,
+    make_batch,
+    make_loader,
+    validation_frames,
+)
+from tasks.policy.flow_matching import sample_chunk, training_loss
+from tasks.policy.metrics import chunk_metrics
+from tasks.policy.model import PolicyModel
+
+log = logging.getLogger(__name__)
+
+EVAL_NOISE_SEED = 1234  # the fixed noise of the offline metrics
+
+
+def lr_factor(step: int, warmup: int, total: int, min_ratio: float) -> float:
+    """Linear warm-up to 1 over `warmup` steps, then cosine to `min_ratio` at `total`."""
+    if step < warmup:
+        return (step + 1) / warmup
+    progress = min(1.0, (step - warmup) / max(1, total - warmup))
+    return min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+def code_version() -> str:
+    """`git describe` of the checkout when there is one, else the package version."""
+    try:
+        out = subprocess.run(
+            ["git", "describe", "--always", "--dirty", "--tags"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            cwd=Path(__file__).parent,
+            check=True,
+        )
+        return out.stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return version("humanego")
+
+
+def default_device() -> torch.device:
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def _autocast(device: torch.device):
+    return torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda")
+
+
+def _to(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+@torch.no_grad()
+def evaluate_policy(
+    model: PolicyModel,
+    data: PolicyData,
+    norm: Normalizer,
+    frames: np.ndarray,
+    cfg: PolicyConfig,
+    device: torch.device,
+) -> dict[str, float]:
+    """Offline metrics at `frames` (no augmentation, fixed noise seed, `euler_steps` steps)."""
+    model.eval()
+    generator = torch.Generator().manual_seed(EVAL_NOISE_SEED)
+    preds, trues, masks = [], [], []
+    for start in range(0, len(frames), cfg.train.batch_size):
+        batch = make_batch(
+            data, norm, frames[start : start + cfg.train.batch_size], None, cfg.augment
+        )
+        inputs = _to({k: torch.from_numpy(v) for k, v in batch.items()}, device)
+        x0 = torch.randn(inputs["action"].shape, generator=generator).to(device)
+        with _autocast(device):
+            ctx = model.encode_context(inputs)
+            chunk = sample_chunk(model, ctx, x0, cfg.train.euler_steps)
+        preds.append(norm.denormalise_actions(chunk.float().cpu().numpy()))
+        trues.append(norm.denormalise_actions(batch["action"]))
+        masks.append(batch["action_mask"])
+    return chunk_metrics(
+        np.concatenate(preds),
+        np.concatenate(trues),
+        np.concatenate(masks),
+        cfg.train.grasp_threshold,
+    )
+
+
+@dataclass
+class TrainResult:
+    run_dir: Path
+    checkpoint: Path
+    step: int
+    metrics: list[dict[str, Any]] = field(default_factory=list)
+
+
+StepCallback = Callable[[int, int, dict[str, float]], None]  # (step, total steps, losses)
+CheckpointCallback = Callable[[Path, dict[str, Any]], None]  # (checkpoint, metrics row)
+
+
+def train_policy(
+    dataset_dir: Path,
+    cfg: PolicyConfig,
+    run_dir: Path,
+    *,
+    device: torch.device | None = None,
+    on_step: StepCallback | None = None,
+    on_checkpoint: CheckpointCallback | None = None,
+) -> TrainResult:
+    """Train (or resume, when `run_dir` holds a checkpoint) a policy on one dataset."""
+    device = device or default_device()
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    tc = cfg.train
+    if tc.torch_threads:
+        torch.set_num_threads(tc.torch_threads)
+    data = load_policy_data(dataset_dir)
+    norm = Normalizer.from_stats(data.stats, Path(dataset_dir) / "stats.json")
+    train_frames, val_frames = data.frames("train"), validation_frames(data, tc.val_max_samples)
+    per_epoch = len(train_frames) // tc.batch_size
+    if per_epoch == 0:
+        raise HumanEgoError(
+            f"dataset {data.dataset_id}: {len(train_frames)} training frames, fewer than "
+            f"train.batch_size={tc.batch_size}"
+        )
+    total = (
+        tc.epochs * per_epoch if tc.max_steps is None else min(tc.max_steps, tc.epochs * per_epoch)
+    )
+
+    torch.manual_seed(tc.seed)
+    model = PolicyModel(cfg.model).to(device)
+    ema = copy.deepcopy(model).requires_grad_(False)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    step, metrics = 0, []
+    if (run_dir / CHECKPOINT / STATE).is_file():
+        state = load_training_state(run_dir, model, ema, optimizer)
+        if state["dataset_id"] != data.dataset_id:
+            raise HumanEgoError(
+                f"{run_dir}: checkpoint of dataset {state['dataset_id']!r}, "
+                f"not {data.dataset_id!r}; use a new run folder"
+            )
+        step, metrics = state["step"], state["metrics"]
+        log.info("resuming %s at step %d of %d", run_dir, step, total)
+
+    def checkpoint(epoch: int, losses: list[float]) -> Path:
+        row = {
+            "epoch": epoch,
+            "step": step,
+            "train_loss": float(np.mean(losses)) if losses else None,
+        }
+        row |= evaluate_policy(ema, data, norm, val_frames, cfg, device)
+        metrics.append(row)
+        state = {
+            "step": step,
+            "total_steps": total,
+            "scheduler": {
+                "step": step,
+                "lr_factor": lr_factor(step, tc.warmup_steps, total, tc.min_lr_ratio),
+            },
+            "config": cfg.model_dump(mode="json"),
+            "dataset_id": data.dataset_id,
+            "stats": data.stats,
+            "normalizer": norm.to_json(),
+            "metrics": metrics,
+            "code_version": code_version(),
+        }
+        path = save_checkpoint(run_dir, model, ema, optimizer, state)
+        log.info("step %d: %s", step, row)
+        if on_checkpoint is not None:
+            on_checkpoint(path, row)
+        return path
+
+    started, path = time.monotonic(), run_dir / CHECKPOINT
+    out_of_time = False
+    while step < total and not out_of_time:
+        epoch, first = divmod(step, per_epoch)
+        batches = EpochBatches(
+            data, norm, train_frames, tc.batch_size, cfg.augment, tc.seed, epoch, True
+        )
+        losses: list[float] = []
+        for batch in make_loader(batches, tc.num_workers, start=first):
+            for group in optimizer.param_groups:
+                group["lr"] = tc.lr * lr_factor(step, tc.warmup_steps, total, tc.min_lr_ratio)
+            torch.manual_seed(tc.seed * 1_000_003 + step)
+            model.train()
+            with _autocast(device):
+                loss, parts = training_loss(model, _to(batch, device), cfg.loss)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
+            optimizer.step()
+            # EMA with the usual warm-up, so early checkpoints are not dominated by the init.
+            decay = min(tc.ema_decay, (1 + step) / (10 + step))
+            with torch.no_grad():
+                for e, p in zip(ema.parameters(), model.parameters(), strict=True):
+                    e.lerp_(p, 1 - decay)
+            step += 1
+            losses.append(float(loss.detach()))
+            if on_step is not None:
+                on_step(step, total, parts)
+            out_of_time = (
+                tc.time_limit_s is not None and time.monotonic() - started > tc.time_limit_s
+            )
+            epoch_end = step % per_epoch == 0 and (epoch + 1) % tc.eval_every_epochs == 0
+            every = tc.checkpoint_every_steps
+            if step >= total or out_of_time or epoch_end or (every and step % every == 0):
+                path = checkpoint(epoch, losses)
+            if step >= total or out_of_time:
+                break
+    return TrainResult(run_dir=run_dir, checkpoint=path, step=step, metrics=metrics)
