@@ -38,15 +38,19 @@ log = logging.getLogger(__name__)
 
 
 class SweepParams(BaseModel):
-    """Which frames form the scene sweep (appendix E.1: ~1-2 s of head motion, static scene)."""
+    """Which frames triangulate the objects: the static scene before manipulation (E.1)."""
 
-    max_duration_s: float = Field(2.0, gt=0.0)  # appendix E.1: ~1-2 s, ~30-60 frames
-    # The sweep ends this long before the first manipulation frame (the hand may already be
-    # reaching in at the detected onset; the scene is static until the grasp).
+    # The sweep ends this long before the first manipulation frame (the scene is static until
+    # the grasp, but a hand reaching in may hide part of an object).
     end_margin_s: float = Field(0.0, ge=0.0)
-    max_frames: int = Field(60, ge=2)  # evenly subsampled beyond this (tracking cost)
-    # The camera centres must spread at least this far, or there is no parallax to triangulate.
+    # Look back from the end until the camera centre has moved `target_baseline_m` away from
+    # the end's, at most `max_duration_s`: the scene sweep (~1-2 s, appendix E.1), and the
+    # walk-in before it when a head pan that mostly rotates gives too little parallax.
+    target_baseline_m: float = Field(0.25, gt=0.0)
+    max_duration_s: float = Field(4.0, gt=0.0)
+    # Fewer than this much camera motion in the window: no parallax to triangulate from.
     min_baseline_m: float = Field(0.03, gt=0.0)
+    max_frames: int = Field(60, ge=2)  # evenly thinned beyond this (tracking cost)
 
 
 class ObjectParams(BaseModel):
@@ -94,12 +98,15 @@ def select_sweep_frames(
     first_manipulation_index: int,
     params: SweepParams,
 ) -> np.ndarray:
-    """Indices of the sweep frames: the last `max_duration_s` before the first manipulation frame
-    (less `end_margin_s`), evenly thinned to `max_frames`.
+    """Indices of the sweep frames in tracking order: from the last frame before manipulation
+    (less `end_margin_s`) back in time, evenly thinned to `max_frames`.
 
-    Before manipulation the scene is static, and the demonstrator sweeps their head right
-    before starting (appendix E.1), so this window holds the parallax. Raises StageError when
-    the camera centres in it spread less than `min_baseline_m`.
+    Rule: before manipulation the scene is static and the head moves (the scene sweep,
+    appendix E.1). The window reaches back until the camera centre lies `target_baseline_m`
+    from the end frame's, or `max_duration_s`. Tracking runs backwards because the end frame
+    is where the demonstrator is closest to the objects and looks at them, so they are largest
+    there: the detector sees them in the first frame it is given. Raises StageError when the
+    window's camera centres spread less than `min_baseline_m`.
     """
     t = np.asarray(timestamps_ns, np.int64)
     if not 0 < first_manipulation_index < len(t):
@@ -108,20 +115,20 @@ def select_sweep_frames(
             f"(recording has {len(t)} frames)"
         )
     end_ns = t[first_manipulation_index] - round(params.end_margin_s * 1e9)
-    last = int(np.searchsorted(t, end_ns, side="right")) - 1
-    last = min(last, first_manipulation_index - 1)
-    first = int(np.searchsorted(t, t[max(last, 0)] - round(params.max_duration_s * 1e9)))
-    if last - first + 1 < 2:
-        raise StageError(
-            f"sweep: fewer than 2 frames in the {params.max_duration_s} s before manipulation"
-        )
-    idx = np.arange(first, last + 1)
-    baseline_m = float(pdist(T_world_cam[idx, :3, 3]).max())
+    last = min(int(np.searchsorted(t, end_ns, side="right")) - 1, first_manipulation_index - 1)
+    if last < 1:
+        raise StageError(f"sweep: no frames {params.end_margin_s} s before manipulation")
+    earliest = int(np.searchsorted(t, t[last] - round(params.max_duration_s * 1e9)))
+    centres = T_world_cam[earliest : last + 1, :3, 3]
+    reached = np.linalg.norm(centres - centres[-1], axis=1) >= params.target_baseline_m
+    first = earliest + int(np.flatnonzero(reached)[-1]) if reached.any() else earliest
+    idx = np.arange(last, first - 1, -1)
+    baseline_m = float(pdist(T_world_cam[idx, :3, 3]).max()) if len(idx) > 1 else 0.0
     if baseline_m < params.min_baseline_m:
         raise StageError(
             f"sweep: the camera moved only {100 * baseline_m:.1f} cm in the "
-            f"{params.max_duration_s} s before manipulation (need {100 * params.min_baseline_m:.1f}"
-            " cm of parallax): no scene sweep to triangulate objects from"
+            f"{(t[last] - t[first]) * 1e-9:.1f} s before manipulation (need "
+            f"{100 * params.min_baseline_m:.1f} cm of parallax): no scene sweep to triangulate from"
         )
     if len(idx) > params.max_frames:
         idx = idx[np.unique(np.round(np.linspace(0, len(idx) - 1, params.max_frames)).astype(int))]

@@ -24,6 +24,9 @@ class LucasKanadeParams(BaseModel):
     epsilon: float = Field(0.01, gt=0.0)
     # A point is lost when its forward-backward round trip misses by more than this.
     fb_max_error_px: float = Field(1.0, gt=0.0)
+    # Re-align every step against the first frame (no drift; needs the view to change little
+    # over the sequence) instead of only chaining frame to frame (follows large changes).
+    realign_to_first: bool = True
 
 
 class LucasKanadeTracker:
@@ -64,9 +67,14 @@ class LucasKanadeTracker:
             idx = np.flatnonzero(alive)
             if len(idx):
                 step, ok_step = self._flow(prev, gray, current[idx])
-                forward, ok_f = self._flow(first, gray, query[idx], guess=step)
-                back, ok_b = self._flow(gray, first, forward, guess=query[idx])
-                round_trip = np.linalg.norm(back - query[idx], axis=1)
+                if self.params.realign_to_first:
+                    forward, ok_f = self._flow(first, gray, query[idx], guess=step)
+                    back, ok_b = self._flow(gray, first, forward, guess=query[idx])
+                    round_trip = np.linalg.norm(back - query[idx], axis=1)
+                else:
+                    forward, ok_f = step, ok_step
+                    back, ok_b = self._flow(gray, prev, forward, guess=current[idx])
+                    round_trip = np.linalg.norm(back - current[idx], axis=1)
                 inside = (
                     (forward[:, 0] >= 0)
                     & (forward[:, 0] <= width - 1)
