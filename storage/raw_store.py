@@ -57,12 +57,16 @@ def hash_upload(entries: Mapping[str, Path]) -> str:
     """sha256 over the sorted (role/relative path, size, bytes) of every file, streamed.
 
     A symlink contributes its target text, never the target's bytes: hashing follows no link.
+    Ingest refuses links out of the upload and special files after hashing (`check_entries`).
     """
     digest = hashlib.sha256()
     for rel, path in upload_files(entries):
         digest.update(rel.encode() + b"\0")
         if path.is_symlink():
             digest.update(b"link\0" + os.readlink(path).encode() + b"\0")
+            continue
+        if not path.is_file():  # a FIFO or device: never opened (it could block or never end)
+            digest.update(b"special\0" + oct(path.lstat().st_mode).encode() + b"\0")
             continue
         digest.update(path.stat().st_size.to_bytes(8, "little"))
         with path.open("rb") as f:
@@ -98,6 +102,12 @@ def move_entry(src: Path, dest: Path) -> None:
     finally:
         _remove(partial)
     _remove(src)
+
+
+def remove_partials(folder: Path) -> None:
+    """Delete the half-made copies a killed `move_entry` left in `folder` (sources remain)."""
+    for partial in folder.glob(".partial-*"):
+        _remove(partial)
 
 
 def _copy_file(src: str | Path, dest: str | Path) -> None:

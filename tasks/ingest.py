@@ -31,6 +31,7 @@ from storage.raw_store import (
     hash_upload,
     move_entry,
     quarantine,
+    remove_partials,
     sanitise_name,
     store_raw,
     write_json_atomic,
@@ -161,18 +162,20 @@ def _tree(root: Path) -> Iterator[Path]:
 # --- checks -----------------------------------------------------------------------------------
 
 
-def check_links(entries: dict[str, Path]) -> None:
-    """Refuse any symlink that leads out of its own upload (so also out of the inbox)."""
+def check_entries(entries: dict[str, Path]) -> None:
+    """Refuse links that lead out of their own upload (so also out of the inbox), and FIFOs,
+    sockets or devices: only regular files, folders and links inside the upload are read."""
     for root in entries.values():
+        inside = root.resolve() if root.is_dir() and not root.is_symlink() else None
         for path in _tree(root):
-            if not path.is_symlink():
-                continue
-            target = (path.parent / os.readlink(path)).resolve()
-            inside = root.resolve() if root.is_dir() and not root.is_symlink() else None
-            if inside is None or not target.is_relative_to(inside):
-                raise InvalidRecordingError(
-                    path, "symlink", f"a file inside the upload, not a link to {target}"
-                )
+            if path.is_symlink():
+                target = (path.parent / os.readlink(path)).resolve()
+                if inside is None or not target.is_relative_to(inside):
+                    raise InvalidRecordingError(
+                        path, "symlink", f"a file inside the upload, not a link to {target}"
+                    )
+            elif not (path.is_file() or path.is_dir()):
+                raise InvalidRecordingError(path, "file type", "a regular file or folder")
 
 
 def check_kind(upload: Upload, staging: Path) -> Path:
@@ -208,6 +211,7 @@ def claim(staging_root: Path, upload: Upload) -> Iterator[Path | None]:
             return
         staging = folder / upload.key
         staging.mkdir(exist_ok=True)
+        remove_partials(staging)
         try:
             yield staging
         finally:
@@ -273,7 +277,7 @@ def ingest_upload(upload: Upload, settings: Settings, registry: Registry) -> Ing
                 }
             )
         try:
-            check_links(entries)  # before any move: a relative link resolves where it arrived
+            check_entries(entries)  # before any move: links resolve where they arrived
             _gather(entries, staging)
             upload.marker.unlink(missing_ok=True)
             summary = validate_recording(check_kind(upload, staging), upload.task)

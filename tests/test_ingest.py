@@ -332,6 +332,17 @@ def test_top_level_link_out_of_the_inbox_is_refused(
     assert (aria_upload / "recording.vrs").is_file()
 
 
+def test_fifo_in_an_upload_is_refused_without_being_opened(
+    aria_upload: Path, task_inbox: Path, data_settings: Settings
+) -> None:
+    _copy_into(aria_upload, task_inbox)
+    os.mkfifo(task_inbox / "mps_recording_vrs" / "pipe")
+    [result] = _ingest_all(data_settings)  # would block forever if the FIFO were read
+    assert result.outcome == "rejected" and "pipe: file type: a regular file" in (
+        result.error or ""
+    )
+
+
 # --- interrupted runs ---------------------------------------------------------------------------
 
 
@@ -342,10 +353,17 @@ def test_upload_half_moved_by_a_killed_run_is_finished_by_the_next(
     staged = data_settings.path(STAGING) / TASK / ARIA_UPLOAD_NAME
     staged.mkdir(parents=True)
     os.rename(task_inbox / "recording.vrs", staged / "recording.vrs")  # killed after one move
+    (staged / ".partial-0123-mps_recording_vrs").mkdir()  # and half-way through a copy
     [result] = _ingest_all(data_settings)
     assert result.outcome == "accepted"
     assert result.recording_id == hash_upload(_aria_entries(aria_upload))
     assert list((data_settings.data_dir / STAGING / TASK).iterdir()) == []
+    stored = data_settings.data_dir / "raw" / (result.recording_id or "")
+    assert sorted(p.name for p in stored.iterdir()) == [
+        "ingest.json",
+        "mps_recording_vrs",
+        "recording.vrs",
+    ]
 
 
 def test_stored_but_unregistered_upload_is_registered_on_rerun(
