@@ -2,20 +2,45 @@
 
 from __future__ import annotations
 
+import hashlib
+import time
+from pathlib import Path
+
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from prefect.client.orchestration import get_client
+from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterId
 from projectaria_tools.core import calibration
+from scipy.spatial.transform import Rotation
 
-from schemas.geometry import invert_T
+from flows.preprocess import PreprocessParams, preprocess
+from schemas.errors import HumanEgoError, NotFoundError
+from schemas.geometry import invert_T, make_T
+from schemas.task_specs import SERVE_BREAD
+from storage.datasets import open_dataset, registered_datasets
+from storage.registry import Registry
+from storage.registry.models import Recording
+from tasks.dataset import (
+    RowParams,
+    SplitParams,
+    episode_rows,
+    latch_recording,
+    split_recordings,
+)
 from tasks.decode import (
     DecodedRecording,
     DecodeParams,
+    FrameArrays,
+    PinholeCamera,
     build_undistorter,
     pinhole_camera,
     policy_calibration,
     write_decoded,
 )
 from tasks.recordings import open_recording
+from tasks.retarget import RetargetParams, RetargetResult
 from tests.fixtures.recordings import DEVICE_CALIBRATION, RECORDING_VRS_TIMESTAMPS_NS
 
 
@@ -95,3 +120,210 @@ def test_decode_streams_a_frames_recording_and_reads_ranges_back(frames_upload, 
     assert list(decoded.iter_jpeg(31, 35)) == jpegs[31:35]  # across a row-group boundary
     assert list(decoded.iter_jpeg(58, 100)) == jpegs[58:]
     assert decoded.camera.intrinsics == pytest.approx((160.0, 160.0, 159.5, 119.5))
+
+
+# --- rows: REF, tokens, actions -----------------------------------------------------------------
+
+
+def _random_T(rng: np.random.Generator) -> np.ndarray:
+    return make_T(Rotation.random(random_state=rng).as_matrix(), rng.uniform(-2, 2, 3))
+
+
+def _rows_inputs(rng: np.random.Generator, n: int = 40):
+    """Decoded arrays, a right gripper that closes near the croissant, and the sweep poses."""
+    T_world_camera = np.stack([_random_T(rng) for _ in range(n)])
+    camera = PinholeCamera(320, 240, 160.0, 160.0, 159.5, 119.5, np.eye(4))
+    arrays = FrameArrays(
+        frame_index=np.arange(n),
+        timestamps_ns=np.arange(n) * 33_333_333,
+        T_world_device=T_world_camera,
+        T_world_rgb=T_world_camera,
+        T_world_camera=T_world_camera,
+        landmarks_world=np.zeros((n, 2, 21, 3)),
+        confidence=np.ones((n, 2)),
+        valid=np.ones((n, 2), bool),
+    )
+    croissant, plate = _random_T(rng), _random_T(rng)
+    T_world_ee = np.stack(
+        [np.stack([_random_T(rng), croissant @ _random_T(rng)]) for _ in range(n)]
+    )
+    T_world_ee[:, 1, :3, 3] = croissant[:3, 3] + rng.normal(0, 0.01, (n, 3))  # near the anchor
+    closed = np.zeros((n, 2), bool)
+    closed[n // 3 :, 1] = True
+    gripper = RetargetResult(
+        T_world_ee=T_world_ee,
+        grasp=np.where(closed, 0.1, 0.9),
+        grasp_closed=closed,
+        valid=np.ones((n, 2), bool),
+    )
+    return arrays, camera, gripper, np.stack([croissant, plate])
+
+
+def _moved(T: np.ndarray, arrays: FrameArrays, gripper: RetargetResult, objects: np.ndarray):
+    lm = np.einsum("ij,...j->...i", T[:3, :3], arrays.landmarks_world) + T[:3, 3]
+    moved = FrameArrays(
+        **{
+            **{f: getattr(arrays, f) for f in arrays.__dataclass_fields__},
+            "T_world_device": T @ arrays.T_world_device,
+            "T_world_rgb": T @ arrays.T_world_rgb,
+            "T_world_camera": T @ arrays.T_world_camera,
+            "landmarks_world": lm,
+        }
+    )
+    grip = RetargetResult(
+        T_world_ee=T @ gripper.T_world_ee,
+        grasp=gripper.grasp,
+        grasp_closed=gripper.grasp_closed,
+        valid=gripper.valid,
+    )
+    return moved, grip, T @ objects
+
+
+def _rows(arrays, camera, gripper, objects, first=3, last=35):
+    latched = latch_recording(first, gripper, objects, SERVE_BREAD, RowParams())
+    return episode_rows(first, last, arrays, camera, gripper, latched, SERVE_BREAD)
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2**31))
+def test_moving_the_whole_recording_leaves_every_row_unchanged(seed):
+    rng = np.random.default_rng(seed)
+    arrays, camera, gripper, objects = _rows_inputs(rng)
+    moved = _moved(_random_T(rng), arrays, gripper, objects)
+    a, b = _rows(arrays, camera, gripper, objects), _rows(*moved[:1], camera, *moved[1:])
+    # REF moves with the world, so tokens (hand-entity blocks included), actions and object
+    # poses are all invariant.
+    np.testing.assert_allclose(a.ict, b.ict, atol=1e-6)
+    np.testing.assert_array_equal(a.ict_mask, b.ict_mask)
+    np.testing.assert_allclose(a.action, b.action, atol=1e-6)
+    np.testing.assert_allclose(a.object_poses, b.object_poses, atol=1e-6)
+
+
+def test_rows_of_a_single_arm_task_mask_the_unused_arm_and_latch_the_anchor():
+    arrays, camera, gripper, objects = _rows_inputs(np.random.default_rng(0))
+    rows = _rows(arrays, camera, gripper, objects)
+    assert rows.length == 33
+    assert not rows.action_mask[:, :10].any() and rows.action_mask[:, 10:].all()  # right only
+    assert not rows.ict_mask[:, 0].any() and rows.ict_mask[:, 1:4].all()
+    np.testing.assert_allclose(rows.T_world_ref, arrays.T_world_camera[3])
+    # From grasp onset (frame 40 // 3 = 13) the croissant keeps its pose relative to the gripper.
+    onset = 13 - 3
+    T_ee_obj = invert_T(rows.T_ref_ee[onset:, 1]) @ rows.T_ref_objects[onset:, 0]
+    np.testing.assert_allclose(T_ee_obj, np.broadcast_to(T_ee_obj[0], T_ee_obj.shape), atol=1e-9)
+    np.testing.assert_allclose(rows.T_ref_objects[:, 1], rows.T_ref_objects[:1, 1].repeat(33, 0))
+
+
+def test_split_by_recording_is_deterministic_and_has_a_validation_recording():
+    ids = [f"{i:064x}" for i in range(5)]
+    split = split_recordings(ids, SplitParams())
+    assert split == split_recordings(list(reversed(ids)), SplitParams())
+    assert "val" in split.values() and "train" in split.values()
+    assert split_recordings(ids[:1], SplitParams()) in ({ids[0]: "train"}, {ids[0]: "val"})
+    assert set(split_recordings(ids[:2], SplitParams()).values()) == {"train", "val"}
+    more = split_recordings([*ids, *(f"{i:064x}" for i in range(5, 40))], SplitParams())
+    assert all(more[i] == split[i] for i in ids[1:]) or sum(s == "val" for s in split.values()) == 1
+
+
+# --- the flow -----------------------------------------------------------------------------------
+
+
+def _register(settings, upload, task: str = "serve_bread") -> str:
+    recording_id = hashlib.sha256(str(upload).encode()).hexdigest()
+    registry = Registry.from_settings(settings)
+    registry.save_recording(
+        Recording(
+            id=recording_id,
+            task=task,
+            status="accepted",
+            kind="frames",
+            device="test",
+            frames=None,
+            duration_s=None,
+            error=None,
+            original_name=upload.name,
+            raw_path=str(upload),
+        )
+    )
+    registry.close()
+    return recording_id
+
+
+def _task_states(flow_state) -> dict[str, list[str]]:
+    """Stage name -> the state names of its task runs in one flow run."""
+    flow_run_id = flow_state.state_details.flow_run_id
+    with get_client(sync_client=True) as client:
+        runs = client.read_task_runs(
+            flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=[flow_run_id]))
+        )
+    states: dict[str, list[str]] = {}
+    for run in runs:
+        states.setdefault(run.name.rsplit("-", 1)[0], []).append(run.state.name)
+    return states
+
+
+def test_flow_reports_a_recording_without_manipulation_and_builds_nothing(
+    prefect_harness, data_settings, frames_upload
+):
+    recording_id = _register(data_settings, frames_upload)
+    summary = preprocess(task="serve_bread")
+    assert summary.dataset_id is None
+    assert summary.failures == {
+        recording_id: "phases: no manipulation phase (no MANIP or FINISHED frames)"
+    }
+
+
+def test_flow_refuses_a_task_without_recordings(prefect_harness, data_settings):
+    with pytest.raises(NotFoundError, match="task 'serve_bread': no accepted recordings"):
+        preprocess(task="serve_bread")
+
+
+def test_flow_needs_exactly_one_of_task_and_recording(prefect_harness, data_settings):
+    with pytest.raises(HumanEgoError, match="exactly one of --task or --recording"):
+        preprocess(task="serve_bread", recording_id="abc")
+
+
+@pytest.fixture(scope="session")
+def synthetic_serve_bread(tmp_path_factory) -> Path:
+    """One Serve Bread demonstration (about 21 s at 30 fps) from the synthetic generator."""
+    from sim_eval.synth import generate_episode
+
+    return generate_episode("serve_bread", 1, tmp_path_factory.mktemp("synth") / "ep0")
+
+
+@pytest.mark.slow
+def test_flow_second_run_is_all_cache_hits_and_a_retarget_change_reruns_only_later_stages(
+    prefect_harness, data_settings, synthetic_serve_bread, frames_upload
+):
+    good = _register(data_settings, synthetic_serve_bread)
+    bad = _register(data_settings, frames_upload)
+
+    start = time.perf_counter()
+    first = preprocess(task="serve_bread", return_state=True)
+    first_s = time.perf_counter() - start
+    summary = first.result()
+    assert summary.recordings == [good] and set(summary.failures) == {bad}
+    dataset = open_dataset(summary.dataset_path)
+    assert dataset.info.num_frames == summary.frames > 0
+    assert (dataset.path / "frames").is_dir()
+
+    start = time.perf_counter()
+    second = preprocess(task="serve_bread", return_state=True)
+    second_s = time.perf_counter() - start
+    assert second.result().dataset_id == summary.dataset_id
+    states = _task_states(second)
+    for stage in ("decode", "retarget", "objects", "rows", "dataset"):
+        assert set(states[stage]) == {"Cached"}, (stage, states[stage])
+    assert states["phases"].count("Cached") == 1  # the failing recording's phases rerun
+    assert second_s < 0.05 * first_s, (first_s, second_s)
+
+    changed = PreprocessParams(retarget=RetargetParams(d_max_m=0.09))
+    third = preprocess(task="serve_bread", params=changed, return_state=True)
+    states = _task_states(third)
+    assert set(states["decode"]) == {"Cached"} and set(states["objects"]) == {"Cached"}
+    assert states["phases"].count("Cached") == 1
+    for stage in ("retarget", "rows", "dataset"):
+        assert "Cached" not in states[stage], (stage, states[stage])
+    assert third.result().dataset_id != summary.dataset_id
+    registry = Registry.from_settings(data_settings)
+    assert len(registered_datasets(registry, task="serve_bread")) == 2
+    registry.close()
