@@ -9,14 +9,19 @@ Order of operations (the paper lists the rules, not their order; this is ours):
    frames, then the norm (averaging vectors, not norms, keeps noise from biasing speeds up).
 2. Head class per frame: STOP if v < v_stop and w < w_stop; ROTATE if w > w_rot and
    v < v_rot_max; FORWARD otherwise ("the remaining high-linear-speed frames").
-3. STOP runs of at least `min_stop_hold_frames` become MANIP; shorter ones TRANSITION.
+3. MANIP is entered once a STOP run has lasted `min_stop_hold_frames`: the run's first
+   `min_stop_hold_frames - 1` frames are TRANSITION, the rest MANIP (a shorter run is all
+   TRANSITION). Waiting out the hold keeps the head's settling after a sweep out of MANIP.
 4. TRANSITION buffer: `transition_buffer_frames` frames centred on every change of this head
    mode sequence (half before, half after the change).
-5. Hand demotion: a MANIP frame becomes TRANSITION if, for any tracked hand, the mean velocity
-   over a centred `hand_window_frames` window (net displacement over the window's duration)
-   exceeds `v_hand`. Frames without a tracked hand are never demoted. Demoted frames get no
-   further buffer. MANIP runs that this leaves shorter than `min_stop_hold_frames` become
-   TRANSITION, so that no episode is a sliver between two fast hand motions.
+5. Hand demotion, with "fast" meaning that for some tracked hand the mean velocity over a
+   centred `hand_window_frames` window (net displacement over the window's duration) exceeds
+   `v_hand` (frames without a tracked hand are never fast). By default ("edges") the fast
+   frames at the start and at the end of each MANIP run are demoted to TRANSITION: E.2's
+   purpose, "trimming reaching/retracting motion away from the manipulation core", without
+   cutting a fast transport out of the middle of a demonstration. "frames" demotes every fast
+   MANIP frame, as E.2 states the rule. Demoted frames get no further buffer. MANIP runs left
+   shorter than `min_stop_hold_frames` become TRANSITION (no sliver episodes).
 6. FINISHED: in the last MANIP run of the recording, the trailing frames in which the head is
    stopped and no tracked hand moves faster than v_stop form the final hold; if they last at
    least `finished_stop_frames` they become FINISHED. Hand stillness is the mean velocity over
@@ -29,6 +34,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import IntEnum
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, Field
@@ -66,6 +72,9 @@ class PhaseParams(BaseModel, frozen=True):
     finished_stop_frames: int = Field(30, ge=1)  # finished-stop length (E.2)
     # Not in the paper: light smoothing of the head speeds against SLAM jitter.
     speed_smoothing_frames: int = Field(5, ge=1)
+    # Which fast-hand frames are demoted: "edges" trims reaching/retracting at the start and end
+    # of each MANIP run (E.2's stated purpose); "frames" demotes every fast frame (E.2 literally).
+    hand_demotion: Literal["edges", "frames"] = "edges"
 
 
 @dataclass(frozen=True)
@@ -177,14 +186,20 @@ def detect_phases(
     stop = (v < params.v_stop_mps) & (w < params.w_stop_radps)
     rotate = ~stop & (w > params.w_rot_radps) & (v < params.v_rot_max_mps)
     modes = np.where(stop, Mode.MANIP, np.where(rotate, Mode.ROTATE, Mode.FORWARD)).astype(np.int8)
-    for a, b in runs(stop):
-        if b - a + 1 < params.min_stop_hold_frames:
-            modes[a : b + 1] = Mode.TRANSITION
+    for a, b in runs(stop):  # MANIP is entered once the stop has lasted the minimum hold
+        modes[a : min(a + params.min_stop_hold_frames - 1, b + 1)] = Mode.TRANSITION
     modes = _buffer_changes(modes, params.transition_buffer_frames)
 
     hand_speed = hand_window_speed(timestamps_ns, hands, params.hand_window_frames)
-    fastest = np.max(np.nan_to_num(hand_speed, nan=-np.inf), axis=1)  # untracked: never fast
-    modes[(modes == Mode.MANIP) & (fastest > params.v_hand_mps)] = Mode.TRANSITION
+    fast = np.max(np.nan_to_num(hand_speed, nan=-np.inf), axis=1) > params.v_hand_mps
+    if params.hand_demotion == "frames":
+        modes[(modes == Mode.MANIP) & fast] = Mode.TRANSITION
+    else:
+        for a, b in runs(modes == Mode.MANIP):
+            slow = np.flatnonzero(~fast[a : b + 1])
+            first, last = (a + slow[0], a + slow[-1]) if len(slow) else (b + 1, b)
+            modes[a:first] = Mode.TRANSITION
+            modes[last + 1 : b + 1] = Mode.TRANSITION
     manip_runs = runs(modes == Mode.MANIP)
     for a, b in manip_runs:
         if b - a + 1 < params.min_stop_hold_frames:
@@ -197,6 +212,9 @@ def detect_phases(
             timestamps_ns[a : b + 1], hands[a : b + 1], params.finished_stop_frames
         )
         hold_fastest = np.max(np.nan_to_num(hold_speed, nan=-np.inf), axis=1)
+        half = params.finished_stop_frames // 2
+        if len(hold_fastest) > 2 * half + 1:  # the last full window stands for the shorter ones
+            hold_fastest[-half:] = hold_fastest[-half - 1]
         still = stop[a : b + 1] & ~(hold_fastest > params.v_stop_mps)
         moving = np.flatnonzero(~still)
         hold_start = a + (moving[-1] + 1 if len(moving) else 0)

@@ -52,15 +52,17 @@ def _timeline(seed: int = 0, trailing_walk: bool = False):
     seen = labels != "walk"
     hands[seen, 1] = pos[seen] + [0.1, 0.4, -0.5]
     manip_t = np.where(labels == "manip", t - t[labels == "manip"][0], -1.0)
-    reach = (manip_t >= 1.0) & (manip_t < 2.0)  # 0.4 m/s reach
-    hands[reach, 1, 1] += 0.4 * (manip_t[reach] - 1.0)
-    after = manip_t >= 2.0
-    hands[after, 1, 1] += 0.4
-    slow = after & (labels == "manip")  # slow manipulation, 5 cm/s circles
+    reach = (manip_t >= 0.5) & (manip_t < 1.5)  # 0.4 m/s as the head comes to rest
+    hands[reach, 1, 1] += 0.4 * (manip_t[reach] - 0.5)
+    hands[manip_t >= 1.5, 1, 1] += 0.4
+    carry = (manip_t >= 5.0) & (manip_t < 5.5)  # one fast move in the middle, 0.3 m/s
+    hands[carry, 1, 2] += 0.3 * (manip_t[carry] - 5.0)
+    hands[manip_t >= 5.5, 1, 2] += 0.15
+    slow = manip_t >= 1.5  # otherwise slow manipulation, 5 cm/s circles
     hands[slow, 1, 0] += 0.05 / (2 * np.pi * 0.3) * np.sin(2 * np.pi * 0.3 * manip_t[slow])
     hands[labels == "hold", 1] = hands[np.flatnonzero(labels == "manip")[-1], 1]
     hands[:, 1] += rng.normal(scale=0.002, size=(n, 3)) * seen[:, None]  # tracker noise
-    return (t * 1e9).astype(np.int64), T, hands, labels, reach
+    return (t * 1e9).astype(np.int64), T, hands, labels, reach, carry
 
 
 def _middle(labels: np.ndarray, name: str, margin: int = 12) -> np.ndarray:
@@ -69,21 +71,26 @@ def _middle(labels: np.ndarray, name: str, margin: int = 12) -> np.ndarray:
 
 
 def test_timeline_phases_land_in_their_modes():
-    ts, T, hands, labels, reach = _timeline()
+    ts, T, hands, labels, reach, _ = _timeline()
     modes = detect_phases(ts, T, hands).modes
     assert (modes[_middle(labels, "walk")] == Mode.FORWARD).all()
-    sweep = _middle(labels, "sweep", 15)
-    assert np.mean(modes[sweep] == Mode.ROTATE) > 0.9
-    manip = np.flatnonzero((labels == "manip") & ~reach)[15:-15]
-    reach_core = np.flatnonzero(reach)[5:-5]
-    assert (modes[reach_core] == Mode.TRANSITION).all()  # the fast reach is demoted
-    kept_manip = np.setdiff1d(manip, np.flatnonzero(reach) + np.arange(-3, 4)[:, None])
-    assert (modes[kept_manip] == Mode.MANIP).all()
+    assert np.mean(modes[_middle(labels, "sweep", 15)] == Mode.ROTATE) > 0.9
+    assert (modes[np.flatnonzero(reach)[-20:-3]] == Mode.TRANSITION).all()  # reach trimmed
+    core = np.flatnonzero(labels == "manip")[np.flatnonzero(reach)[-1] + 5 :]
+    core = core[np.isin(core, np.flatnonzero(labels == "manip"))]
+    assert (modes[core[:-30]] == Mode.MANIP).all()  # the fast move inside the core stays
     assert (modes[_middle(labels, "hold", 3)] == Mode.FINISHED).all()
 
 
+def test_frame_demotion_drops_every_fast_hand_frame():
+    ts, T, hands, _, _, carry = _timeline()
+    modes = detect_phases(ts, T, hands, PhaseParams(hand_demotion="frames")).modes
+    assert (modes[np.flatnonzero(carry)[3:-3]] == Mode.TRANSITION).all()
+    assert len(runs(np.isin(modes, [Mode.MANIP, Mode.FINISHED]))) == 2
+
+
 def test_kept_frames_are_manipulation_and_hold_only():
-    ts, T, hands, labels, _ = _timeline(seed=1, trailing_walk=True)
+    ts, T, hands, labels, _, _ = _timeline(seed=1, trailing_walk=True)
     result = detect_phases(ts, T, hands)
     kept = np.isin(result.modes, [Mode.MANIP, Mode.FINISHED])
     assert np.isin(labels[kept], ["manip", "hold"]).all()
@@ -92,14 +99,12 @@ def test_kept_frames_are_manipulation_and_hold_only():
     assert (result.modes[_middle(labels, "hold", 10)] == Mode.FINISHED).all()
 
 
-def test_episodes_are_the_contiguous_kept_runs():
-    ts, T, hands, _, _ = _timeline(seed=2)
+def test_an_episode_is_a_contiguous_kept_run_ending_in_the_final_hold():
+    ts, T, hands, _, _, _ = _timeline(seed=2)
     result = detect_phases(ts, T, hands)
-    kept = np.isin(result.modes, [Mode.MANIP, Mode.FINISHED])
-    assert result.episodes == runs(kept)
-    assert len(result.episodes) == 2  # manipulation before and after the demoted reach
-    first, last = result.episodes[-1]
-    assert result.modes[last] == Mode.FINISHED and last - first + 1 >= 30
+    assert result.episodes == runs(np.isin(result.modes, [Mode.MANIP, Mode.FINISHED]))
+    [(first, last)] = result.episodes
+    assert result.modes[first] == Mode.MANIP and result.modes[last] == Mode.FINISHED
 
 
 def test_short_stop_is_not_manipulation():
@@ -111,16 +116,21 @@ def test_short_stop_is_not_manipulation():
     assert not np.isin(modes, [Mode.MANIP, Mode.FINISHED]).any()  # a 10-frame pause
 
 
-def test_mode_changes_get_a_transition_buffer():
+def test_manip_starts_after_the_minimum_hold_and_half_the_buffer():
     n = 200
     ts = (np.arange(n) / FPS * 1e9).astype(np.int64)
     v = np.where(np.arange(n) < 100, 0.5, 0.0)
     y = np.concatenate([[0.0], np.cumsum(v[:-1] / FPS)])
     T = make_T(np.tile(np.eye(3), (n, 1, 1)), np.stack([np.zeros(n), y, np.zeros(n)], -1))
-    modes = detect_phases(ts, T, np.full((n, 2, 3), np.nan), PhaseParams()).modes
-    change = int(np.flatnonzero(np.diff((modes == Mode.FORWARD).astype(int)))[0]) + 1
-    assert (modes[change : change + 10] == Mode.TRANSITION).all()
-    assert modes[change - 1] == Mode.FORWARD and modes[change + 10] != Mode.TRANSITION
+    p = PhaseParams()
+    modes = detect_phases(ts, T, np.full((n, 2, 3), np.nan), p).modes
+    speed, _ = head_speeds(ts, T, p.speed_smoothing_frames)
+    stop = int(np.argmax(speed < p.v_stop_mps))
+    half = p.transition_buffer_frames // 2
+    manip_start = stop + p.min_stop_hold_frames - 1 + half
+    assert (modes[: stop - half] == Mode.FORWARD).all()
+    assert (modes[stop - half : manip_start] == Mode.TRANSITION).all()
+    assert np.isin(modes[manip_start:], [Mode.MANIP, Mode.FINISHED]).all()
 
 
 def test_head_speeds_are_metres_and_radians_per_second():
