@@ -13,13 +13,15 @@ import cv2
 import numpy as np
 
 from schemas.geometry import gram_schmidt, make_T
+from tasks.decode import encode_jpeg
 from tasks.perception.inpaint import BackgroundPlate, CameraView, InpaintParams, make_inpainter
 from tasks.render import render_observation
-from tasks.visual import VisualParams, encode_jpeg, hand_arm_mask
+from tasks.visual import VisualParams, hand_arm_mask
 from tests.fixtures.visual import (
     HEIGHT,
     K_POLICY,
     TABLE,
+    UP_CAM,
     WIDTH,
     camera_looking_at,
     default_hand_pose,
@@ -51,9 +53,7 @@ def _frames(texture: np.ndarray, T_world_cam: np.ndarray):
                 hand_landmarks_cam(default_hand_pose(0.09 + 0.03 * np.cos(phase)), 0.2),
             ]
         )
-        image = background
-        for hand in hands:
-            image, _ = draw_arm(image, hand, K_POLICY)
+        image, _ = draw_arm(background, hands, K_POLICY)
         yield image, hands
 
 
@@ -88,7 +88,7 @@ def main() -> None:
     }
     area = 0.0
     for image, hands in frames:
-        mask = timed("mask", hand_arm_mask, hands, K_POLICY, HEIGHT, WIDTH, params)
+        mask = timed("mask", hand_arm_mask, hands, UP_CAM, K_POLICY, HEIGHT, WIDTH, params)
         area += mask.mean() / FRAMES
         T_cam_ee = np.stack([_ee_pose(hand) for hand in hands])
         for backend, inpainter in inpainters.items():

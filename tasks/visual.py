@@ -41,19 +41,34 @@ HAND_SEGMENTS = np.array(
     ]
 )  # fmt: skip
 PALM_LANDMARKS = np.array([WRIST, THUMB_MCP, INDEX_MCP, 11, 14, 17])  # palm hull corners
-FINGER_MCPS = np.array([INDEX_MCP, 11, 14, 17])  # their centroid sets the forearm's direction
+
+
+class ArmPrior(BaseModel):
+    """The arm MPS does not track, from average adult anthropometry: a shoulder at a fixed
+    offset from the head (turning with the head's yaw, not its pitch), an upper arm and a
+    forearm, the elbow bent down, outward and back. The wrist often bends (a grasp from
+    above), so the forearm does not continue the hand's axis; the two-bone arm follows it."""
+
+    shoulder_lateral_m: float = Field(0.19, ge=0)  # to the hand's side of the head
+    shoulder_back_m: float = 0.06
+    shoulder_down_m: float = 0.22
+    upper_arm_m: float = Field(0.29, gt=0)
+    forearm_m: float = Field(0.26, gt=0)
+    forearm_radius_m: tuple[float, float] = (0.034, 0.042)  # at the wrist, at the elbow
+    upper_arm_radius_m: float = Field(0.05, gt=0)
+    # Elbow bend direction in (lateral, forward, up) head axes: outward, back and down.
+    elbow_hint: tuple[float, float, float] = (0.5, -0.4, -0.8)
 
 
 class VisualParams(BaseModel):
     """Visual stage parameters; every field is part of the stage's artefact key.
 
     The paper (3.2) segments with SAM2 and inpaints with LaMa; these defaults replace the
-    segmenter with the landmark mask (DESIGN.md 6) and size it to an adult hand.
+    segmenter with the landmark mask (DESIGN.md 6) and size it to an adult hand and arm.
     """
 
     finger_radius_m: float = Field(0.011, gt=0)  # capsule radius around finger segments
-    forearm_width_m: float = Field(0.07, gt=0)  # at the wrist
-    forearm_taper: float = Field(1.4, ge=1.0)  # width at the image border / width at the wrist
+    arm: ArmPrior = ArmPrior()
     dilation_px: int = Field(3, ge=0)  # safety margin for landmark noise
     near_m: float = Field(0.03, gt=0)  # geometry is clipped at this depth in front of the camera
     jpeg_quality: int = Field(90, ge=1, le=100)
@@ -105,81 +120,107 @@ def draw_capsules(
     mask: np.ndarray,
     starts_cam: np.ndarray,
     ends_cam: np.ndarray,
-    radius_m: float,
+    start_radius_m: float | np.ndarray,
+    end_radius_m: float | np.ndarray,
     K: np.ndarray,
     near_m: float,
 ) -> None:
-    """Draw (S, 3) camera-frame 3D capsules of `radius_m` into a uint8 mask, in place.
+    """Draw (S, 3) camera-frame 3D capsules (radius tapering start to end) into a uint8 mask.
 
     The projected radius follows each end's depth; segments are clipped at `near_m`, and
     segments with a NaN end are skipped. Works for finger bones and robot links alike.
     """
-    a, b, keep = _clip_to_near(np.asarray(starts_cam, float), np.asarray(ends_cam, float), near_m)
+    a, b = np.asarray(starts_cam, float), np.asarray(ends_cam, float)
+    r_a = np.broadcast_to(np.asarray(start_radius_m, float), (len(a),))
+    r_b = np.broadcast_to(np.asarray(end_radius_m, float), (len(a),))
+    a_cut, b_cut, keep = _clip_to_near(a, b, near_m)
     if not keep.any():
         return
-    a, b = a[keep], b[keep]
+    # The radius where a clip cut the bone, by the fraction of its length the cut removed.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        length = np.linalg.norm(b - a, axis=1)
+        s_a = np.nan_to_num(np.linalg.norm(a_cut - a, axis=1) / length)
+        s_b = np.nan_to_num(np.linalg.norm(b_cut - a, axis=1) / length, nan=1.0)
+    r_a, r_b = r_a + s_a * (r_b - r_a), r_a + s_b * (r_b - r_a)
+    a, b, r_a, r_b = a_cut[keep], b_cut[keep], r_a[keep], r_b[keep]
     uv_a, _ = project_points(a, K, near_m * 0.999)
     uv_b, _ = project_points(b, K, near_m * 0.999)
-    _fill_capsules(mask, uv_a, uv_b, K[0, 0] * radius_m / a[:, 2], K[0, 0] * radius_m / b[:, 2])
+    _fill_capsules(mask, uv_a, uv_b, K[0, 0] * r_a / a[:, 2], K[0, 0] * r_b / b[:, 2])
 
 
-def _distance_to_border(p: np.ndarray, d: np.ndarray, height: int, width: int) -> float:
-    """How far along unit direction d a ray from p runs before it leaves the image."""
-    limits = []
-    for value, step, size in ((p[0], d[0], width), (p[1], d[1], height)):
-        if step > 1e-9:
-            limits.append((size - value) / step)
-        elif step < -1e-9:
-            limits.append(-value / step)
-    return max(min(limits), 0.0) if limits else 0.0
+def _two_bone_elbow(
+    shoulder: np.ndarray, wrist: np.ndarray, upper_m: float, fore_m: float, hint: np.ndarray
+) -> np.ndarray:
+    """The elbow of a shoulder-elbow-wrist chain, bent toward `hint` (reach clamped)."""
+    axis = wrist - shoulder
+    reach = float(np.linalg.norm(axis))
+    axis = axis / max(reach, 1e-9)
+    reach = float(np.clip(reach, abs(upper_m - fore_m) + 1e-4, upper_m + fore_m - 1e-4))
+    along = (upper_m**2 + reach**2 - fore_m**2) / (2 * reach)
+    bend = hint - (hint @ axis) * axis
+    bend = bend / max(float(np.linalg.norm(bend)), 1e-9)
+    return shoulder + along * axis + np.sqrt(max(upper_m**2 - along**2, 0.0)) * bend
 
 
-def _draw_forearm(
-    mask: np.ndarray, hand_cam: np.ndarray, K: np.ndarray, params: VisualParams
-) -> None:
-    """The forearm, which MPS does not track: from the wrist away from the knuckles, in the
-    image, as far as the image border, widening by `forearm_taper` toward the border."""
-    wrist = hand_cam[WRIST]
-    mcps = hand_cam[FINGER_MCPS]
-    mcps = mcps[np.isfinite(mcps).all(axis=1) & (mcps[:, 2] > params.near_m)]
-    if not (np.isfinite(wrist).all() and wrist[2] > params.near_m and len(mcps)):
-        return
-    (wrist_uv, mcp_uv), _ = project_points(np.stack([wrist, mcps.mean(axis=0)]), K, params.near_m)
-    direction = wrist_uv - mcp_uv
-    length = float(np.hypot(*direction))
-    if length < 1.0:  # forearm along the viewing ray: its wrist disc covers it
-        return
-    direction /= length
-    height, width = mask.shape
-    half_width = K[0, 0] * params.forearm_width_m / 2 / wrist[2]
-    end_half_width = half_width * params.forearm_taper
-    reach = _distance_to_border(wrist_uv, direction, height, width) + end_half_width
-    end_uv = wrist_uv + direction * min(reach, 1e4)
-    _fill_capsules(
-        mask, wrist_uv[None], end_uv[None], np.array([half_width]), np.array([end_half_width])
-    )
+def arm_joints_cam(landmarks_cam: np.ndarray, up_cam: np.ndarray, prior: ArmPrior) -> np.ndarray:
+    """(2, 2, 3) elbow and shoulder per hand (left, right) in the camera frame; NaN for an
+    absent hand. `up_cam`: the world's up direction in the camera frame (gravity)."""
+    up = np.asarray(up_cam, float) / np.linalg.norm(up_cam)
+    forward = np.array([0.0, 0.0, 1.0]) - up[2] * up  # the view direction, levelled
+    if np.linalg.norm(forward) < 1e-3:  # looking straight down: the image top is forward
+        forward = np.array([0.0, -1.0, 0.0]) - up[1] * up
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, up)
+    joints = np.full((2, 2, 3), np.nan)
+    for hand, side in ((0, -1.0), (1, 1.0)):
+        wrist = landmarks_cam[hand, WRIST]
+        if not np.isfinite(wrist).all():
+            continue
+        shoulder = (
+            side * prior.shoulder_lateral_m * right
+            - prior.shoulder_back_m * forward
+            - prior.shoulder_down_m * up
+        )
+        lateral, ahead, upward = prior.elbow_hint
+        hint = side * lateral * right + ahead * forward + upward * up
+        elbow = _two_bone_elbow(shoulder, wrist, prior.upper_arm_m, prior.forearm_m, hint)
+        joints[hand] = elbow, shoulder
+    return joints
+
+
+def up_in_camera(T_world_cam: np.ndarray) -> np.ndarray:
+    """The world's up (MPS world is z-up, DESIGN.md 4.2) as a camera-frame direction."""
+    return T_world_cam[:3, :3].T @ np.array([0.0, 0.0, 1.0])
 
 
 def hand_arm_mask(
-    landmarks_cam: np.ndarray, K: np.ndarray, height: int, width: int, params: VisualParams
+    landmarks_cam: np.ndarray,
+    up_cam: np.ndarray,
+    K: np.ndarray,
+    height: int,
+    width: int,
+    params: VisualParams,
 ) -> np.ndarray:
-    """(H, W) bool mask of both hands and forearms from (2, 21, 3) camera-frame landmarks.
+    """(H, W) bool mask of both hands and arms from (2, 21, 3) camera-frame landmarks.
 
-    Finger and palm bones become capsules, the palm its convex hull, the forearm a widening
-    band from the wrist to the image border; the union is dilated by `dilation_px`. A hand
-    whose landmarks are NaN (not tracked) contributes nothing.
+    Finger and palm bones become capsules, the palm its convex hull, and the arm a forearm
+    and an upper-arm capsule to the shoulder prior (`ArmPrior`; `up_cam` from `up_in_camera`).
+    The union is dilated by `dilation_px`. A hand with NaN landmarks (not tracked) adds nothing.
     """
     landmarks_cam = np.asarray(landmarks_cam, dtype=np.float64)
-    if landmarks_cam.shape[-2:] != (NUM_HAND_LANDMARKS, 3):
-        raise StageError(f"hand landmarks: expected (hands, 21, 3), got {landmarks_cam.shape}")
+    if landmarks_cam.shape != (2, NUM_HAND_LANDMARKS, 3):
+        raise StageError(f"hand landmarks: expected (2, 21, 3), got {landmarks_cam.shape}")
     mask = np.zeros((height, width), dtype=np.uint8)
-    for hand in landmarks_cam:
+    arm = params.arm
+    joints = arm_joints_cam(landmarks_cam, up_cam, arm)
+    for hand, (elbow, shoulder) in zip(landmarks_cam, joints, strict=True):
         if not np.isfinite(hand).any():
             continue
         draw_capsules(
             mask,
             hand[HAND_SEGMENTS[:, 0]],
             hand[HAND_SEGMENTS[:, 1]],
+            params.finger_radius_m,
             params.finger_radius_m,
             K,
             params.near_m,
@@ -188,7 +229,15 @@ def hand_arm_mask(
         if palm_ok.sum() >= 3:
             hull = cv2.convexHull(np.round(np.clip(palm_uv[palm_ok], -1e4, 1e4)).astype(np.int32))
             cv2.fillConvexPoly(mask, hull, 1)
-        _draw_forearm(mask, hand, K, params)
+        draw_capsules(
+            mask,
+            np.stack([hand[WRIST], elbow]),
+            np.stack([elbow, shoulder]),
+            np.array([arm.forearm_radius_m[0], arm.upper_arm_radius_m]),
+            np.array([arm.forearm_radius_m[1], arm.upper_arm_radius_m]),
+            K,
+            params.near_m,
+        )
     if params.dilation_px:
         size = 2 * params.dilation_px + 1
         mask = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size)))
@@ -217,24 +266,6 @@ def make_policy_image(
     return render_observation(
         inpainted, T_cam_ee, ee_valid, grasp, closed, keypoints_cam, view.K, params.render
     )
-
-
-def encode_jpeg(image: np.ndarray, quality: int) -> bytes:
-    """RGB uint8 image to JPEG bytes (the dataset's image column)."""
-    ok, data = cv2.imencode(
-        ".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality]
-    )
-    if not ok:
-        raise StageError(f"JPEG encoding failed for an image of shape {image.shape}")
-    return data.tobytes()
-
-
-def decode_jpeg(data: bytes) -> np.ndarray:
-    """JPEG bytes to an RGB uint8 image."""
-    image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
-    if image is None:
-        raise StageError("image column: bytes are not a decodable JPEG")
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
 def mask_overlay(image: np.ndarray, mask: np.ndarray) -> np.ndarray:

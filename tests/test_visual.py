@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import av
+import cv2
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -11,43 +12,43 @@ from scipy.spatial.transform import Rotation
 
 from schemas.errors import StageError
 from schemas.geometry import make_T
+from tasks.decode import decode_jpeg, encode_jpeg
 from tasks.perception.inpaint import (
     BackgroundPlate,
     CameraView,
     InpaintParams,
     OpenCVInpainter,
+    Plane,
     PlateInpainter,
     horizontal_plane,
     make_inpainter,
 )
-from tasks.render import project_points
+from tasks.render import jaw_centres_px, project_points
 from tasks.visual import (
     VisualParams,
-    decode_jpeg,
-    encode_jpeg,
     hand_arm_mask,
+    landmarks_in_camera,
     make_policy_image,
+    up_in_camera,
     write_episode_preview,
 )
 from tests.fixtures.visual import (
     HEIGHT,
     K_POLICY,
     TABLE,
+    UP_CAM,
     WIDTH,
     camera_looking_at,
     default_hand_pose,
     draw_arm,
     hand_landmarks_cam,
+    hands,
     render_table,
     table_texture,
 )
 
 PARAMS = VisualParams()
 NO_HAND = np.full((21, 3), np.nan)
-
-
-def _both(left: np.ndarray, right: np.ndarray = NO_HAND) -> np.ndarray:
-    return np.stack([left, right])
 
 
 @settings(max_examples=60, deadline=None)
@@ -60,7 +61,7 @@ def test_mask_covers_every_landmark_and_reaches_the_border(offset_x, rotvec, pin
     T_cam_hand = default_hand_pose(offset_x)
     T_cam_hand[:3, :3] = T_cam_hand[:3, :3] @ Rotation.from_rotvec(rotvec).as_matrix()
     landmarks = hand_landmarks_cam(T_cam_hand, pinch)
-    mask = hand_arm_mask(_both(landmarks), K_POLICY, HEIGHT, WIDTH, PARAMS)
+    mask = hand_arm_mask(hands(landmarks), UP_CAM, K_POLICY, HEIGHT, WIDTH, PARAMS)
     uv, _ = project_points(landmarks, K_POLICY)
     inside = (uv[:, 0] >= 0) & (uv[:, 0] < WIDTH) & (uv[:, 1] >= 0) & (uv[:, 1] < HEIGHT)
     cols, rows = np.round(uv[inside]).astype(int).T
@@ -71,7 +72,7 @@ def test_mask_covers_every_landmark_and_reaches_the_border(offset_x, rotvec, pin
 
 def test_forearm_points_away_from_the_fingers():
     mask = hand_arm_mask(
-        _both(hand_landmarks_cam(default_hand_pose())), K_POLICY, HEIGHT, WIDTH, PARAMS
+        hands(hand_landmarks_cam(default_hand_pose())), UP_CAM, K_POLICY, HEIGHT, WIDTH, PARAMS
     )
     # The fingers reach up the image, the forearm down to the bottom row, not the top.
     assert mask[-1].any() and not mask[0].any()
@@ -80,18 +81,18 @@ def test_forearm_points_away_from_the_fingers():
 
 def test_mask_covers_the_drawn_arm_without_swallowing_the_scene(table_views):
     landmarks = hand_landmarks_cam(default_hand_pose(0.03), 0.4)
-    _, truth = draw_arm(table_views["background"], landmarks, K_POLICY)
-    mask = hand_arm_mask(_both(landmarks), K_POLICY, HEIGHT, WIDTH, PARAMS)
+    _, truth = draw_arm(table_views["background"], hands(landmarks), K_POLICY)
+    mask = hand_arm_mask(hands(landmarks), UP_CAM, K_POLICY, HEIGHT, WIDTH, PARAMS)
     assert (mask & truth).sum() / truth.sum() >= 0.99
     assert (mask & truth).sum() / mask.sum() >= 0.5
 
 
 def test_absent_hand_masks_nothing_and_two_hands_mask_both():
-    assert not hand_arm_mask(_both(NO_HAND), K_POLICY, HEIGHT, WIDTH, PARAMS).any()
+    assert not hand_arm_mask(hands(NO_HAND), UP_CAM, K_POLICY, HEIGHT, WIDTH, PARAMS).any()
     left = hand_landmarks_cam(default_hand_pose(-0.1))
     right = hand_landmarks_cam(default_hand_pose(0.1))
-    both = hand_arm_mask(_both(left, right), K_POLICY, HEIGHT, WIDTH, PARAMS)
-    one = hand_arm_mask(_both(left), K_POLICY, HEIGHT, WIDTH, PARAMS)
+    both = hand_arm_mask(hands(right, left), UP_CAM, K_POLICY, HEIGHT, WIDTH, PARAMS)
+    one = hand_arm_mask(hands(NO_HAND, left), UP_CAM, K_POLICY, HEIGHT, WIDTH, PARAMS)
     assert both.sum() > 1.5 * one.sum()
     assert not (one & ~both).any()
 
@@ -101,13 +102,13 @@ def test_hand_reaching_behind_the_camera_is_clipped_not_mirrored():
     T_cam_hand[:3, :3] = Rotation.from_rotvec([np.pi / 2, 0, 0]).as_matrix()  # fingers +z
     landmarks = hand_landmarks_cam(T_cam_hand)
     assert (landmarks[:, 2] <= 0.03).any() and (landmarks[:, 2] > 0.1).any()
-    mask = hand_arm_mask(_both(landmarks), K_POLICY, HEIGHT, WIDTH, PARAMS)
+    mask = hand_arm_mask(hands(landmarks), UP_CAM, K_POLICY, HEIGHT, WIDTH, PARAMS)
     assert mask.any() and mask[HEIGHT // 2 :].mean() > mask[: HEIGHT // 3].mean()
 
 
 def test_mask_rejects_landmarks_of_the_wrong_shape():
-    with pytest.raises(StageError, match=r"expected \(hands, 21, 3\)"):
-        hand_arm_mask(np.zeros((2, 20, 3)), K_POLICY, HEIGHT, WIDTH, PARAMS)
+    with pytest.raises(StageError, match=r"expected \(2, 21, 3\)"):
+        hand_arm_mask(np.zeros((2, 20, 3)), UP_CAM, K_POLICY, HEIGHT, WIDTH, PARAMS)
 
 
 def _masked_mae(image: np.ndarray, truth: np.ndarray, mask: np.ndarray) -> float:
@@ -119,8 +120,8 @@ def test_opencv_inpainting_restores_a_smooth_table_within_20_levels():
     T_world_cam = camera_looking_at(np.array([0.0, -0.45, 0.45]), np.array([0.0, 0.05, 0.0]))
     background = render_table(texture, T_world_cam, K_POLICY)
     landmarks = hand_landmarks_cam(default_hand_pose(), 0.3)
-    with_arm, _ = draw_arm(background, landmarks, K_POLICY)
-    mask = hand_arm_mask(_both(landmarks), K_POLICY, HEIGHT, WIDTH, PARAMS)
+    with_arm, _ = draw_arm(background, hands(landmarks), K_POLICY)
+    mask = hand_arm_mask(hands(landmarks), UP_CAM, K_POLICY, HEIGHT, WIDTH, PARAMS)
     view = CameraView(K_POLICY, T_world_cam)
     out = OpenCVInpainter(InpaintParams(backend="opencv")).inpaint(with_arm, mask, view)
     assert _masked_mae(out, background, mask) <= 20
@@ -129,12 +130,12 @@ def test_opencv_inpainting_restores_a_smooth_table_within_20_levels():
 
 def test_plate_inpainting_restores_a_sharp_table_seen_from_another_viewpoint(table_views):
     landmarks = hand_landmarks_cam(default_hand_pose(0.02), 0.5)
-    with_arm, _ = draw_arm(table_views["background"], landmarks, K_POLICY)
-    mask = hand_arm_mask(_both(landmarks), K_POLICY, HEIGHT, WIDTH, PARAMS)
+    with_arm, _ = draw_arm(table_views["background"], hands(landmarks), K_POLICY)
+    mask = hand_arm_mask(hands(landmarks), UP_CAM, K_POLICY, HEIGHT, WIDTH, PARAMS)
     # The plate itself shows the hand elsewhere; its own mask keeps those pixels out.
     plate_landmarks = hand_landmarks_cam(default_hand_pose(-0.1))
-    plate_image, _ = draw_arm(table_views["plate_image"], plate_landmarks, K_POLICY)
-    plate_valid = ~hand_arm_mask(_both(plate_landmarks), K_POLICY, HEIGHT, WIDTH, PARAMS)
+    plate_image, _ = draw_arm(table_views["plate_image"], hands(plate_landmarks), K_POLICY)
+    plate_valid = ~hand_arm_mask(hands(plate_landmarks), UP_CAM, K_POLICY, HEIGHT, WIDTH, PARAMS)
     plate = BackgroundPlate(plate_image, plate_valid, table_views["plate_view"])
     params = InpaintParams()
     out = PlateInpainter([plate], TABLE, params).inpaint(with_arm, mask, table_views["view"])
@@ -171,8 +172,8 @@ def test_plate_backend_needs_a_table_plane():
 
 def test_policy_image_changes_only_masked_and_drawn_pixels(table_views):
     landmarks = hand_landmarks_cam(default_hand_pose(), 0.2)
-    with_arm, _ = draw_arm(table_views["background"], landmarks, K_POLICY)
-    mask = hand_arm_mask(_both(landmarks), K_POLICY, HEIGHT, WIDTH, PARAMS)
+    with_arm, _ = draw_arm(table_views["background"], hands(landmarks), K_POLICY)
+    mask = hand_arm_mask(hands(landmarks), UP_CAM, K_POLICY, HEIGHT, WIDTH, PARAMS)
     T_cam_ee = np.stack([make_T(np.eye(3), [0.0, 0.0, 0.4]), np.full((4, 4), np.nan)])
     keypoints = [np.array([[0.05, 0.05, 0.5]])]
     inpainter = make_inpainter(InpaintParams(backend="opencv"))
@@ -205,14 +206,12 @@ def test_jpeg_round_trip_keeps_the_policy_image():
     decoded = decode_jpeg(encode_jpeg(image, PARAMS.jpeg_quality))
     assert decoded.shape == (HEIGHT, WIDTH, 3)
     assert np.abs(decoded.astype(int) - image.astype(int)).mean() < 4
-    with pytest.raises(StageError, match="not a decodable JPEG"):
-        decode_jpeg(b"not a jpeg")
 
 
 def test_preview_writes_side_by_side_video_and_rerun_file(tmp_path, table_views):
     landmarks = hand_landmarks_cam(default_hand_pose(), 0.2)
-    raw, _ = draw_arm(table_views["background"], landmarks, K_POLICY)
-    mask = hand_arm_mask(_both(landmarks), K_POLICY, HEIGHT, WIDTH, PARAMS)
+    raw, _ = draw_arm(table_views["background"], hands(landmarks), K_POLICY)
+    mask = hand_arm_mask(hands(landmarks), UP_CAM, K_POLICY, HEIGHT, WIDTH, PARAMS)
     frames = ((raw, mask, table_views["background"], table_views["background"]) for _ in range(5))
     mp4, rrd = tmp_path / "preview.mp4", tmp_path / "preview.rrd"
     assert write_episode_preview(frames, mp4, rrd, fps=30) == 5
@@ -220,3 +219,128 @@ def test_preview_writes_side_by_side_video_and_rerun_file(tmp_path, table_views)
         decoded = [frame.to_ndarray(format="rgb24") for frame in container.decode(video=0)]
     assert len(decoded) == 5 and decoded[0].shape == (HEIGHT, 4 * WIDTH, 3)
     assert rrd.stat().st_size > 10_000
+
+
+# --- Acceptance on a synthetic recording (issue 5), against the generator's ground truth ----
+
+
+def _undistort_labels(undistort, labels: np.ndarray) -> np.ndarray:
+    """The decode remap for a label image: nearest neighbour, so ids are not blended."""
+    if undistort.shrunk_size is not None:
+        labels = cv2.resize(labels, undistort.shrunk_size, interpolation=cv2.INTER_NEAREST)
+    return cv2.remap(labels, undistort.map_x, undistort.map_y, cv2.INTER_NEAREST)
+
+
+@pytest.fixture(scope="module")
+def synthetic_policy_frames(synthetic_upload):
+    """Decoded policy frames of the synthetic upload: manipulation frames with the hand in
+    view (image, true hand-arm mask, hand-free image) and sweep frames for plates."""
+    from sim_eval.ground_truth import read_ground_truth, render_ground_truth
+    from sim_eval.head_camera import SEG_LEFT_HAND, SEG_RIGHT_HAND
+    from tasks.decode import (
+        DecodeParams,
+        build_undistorter,
+        frame_arrays,
+        pinhole_camera,
+        policy_calibration,
+    )
+    from tasks.recordings import open_recording
+
+    recording = open_recording(synthetic_upload)
+    decode = DecodeParams()
+    target = policy_calibration(recording.rgb_calibration, decode)
+    camera = pinhole_camera(target)
+    undistort = build_undistorter(recording.rgb_calibration, target, decode.max_oversampling)
+    arrays = frame_arrays(recording, camera)
+    truth = read_ground_truth(synthetic_upload)
+    phase = truth.array("phase")
+    in_view = truth.array("right_in_view") & arrays.valid[:, 1]
+    manipulation = np.nonzero((phase == "manipulation") & in_view)[0]
+    chosen = manipulation[np.linspace(0, len(manipulation) - 1, 8).round().astype(int)]
+    sweep = np.nonzero(phase == "sweep")[0]
+    plates = sweep[np.linspace(0, len(sweep) - 1, 6).round().astype(int)]
+    wanted = set(chosen.tolist()) | set(plates.tolist())
+    images = {
+        frame.index: undistort(frame.image)
+        for frame in recording.iter_frames(0, int(max(wanted)) + 1)
+        if frame.index in wanted
+    }
+    rendered = render_ground_truth(synthetic_upload, chosen)
+    arm_ids = [SEG_LEFT_HAND, SEG_RIGHT_HAND]
+    return {
+        "K": camera.K,
+        "arrays": arrays,
+        "chosen": chosen,
+        "plates": plates,
+        "images": images,
+        "truth_masks": [
+            np.isin(_undistort_labels(undistort, s), arm_ids) for s in rendered.segmentation
+        ],
+        "hand_free": [undistort(image) for image in rendered.rgb_without_human],
+        "table_height_m": truth.layout.table_height_m,
+    }
+
+
+def _frame_mask(frames, k: int) -> np.ndarray:
+    arrays = frames["arrays"]
+    T_world_cam = arrays.T_world_camera[k]
+    return hand_arm_mask(
+        landmarks_in_camera(arrays.landmarks_world[k], T_world_cam),
+        up_in_camera(T_world_cam),
+        frames["K"],
+        HEIGHT,
+        WIDTH,
+        PARAMS,
+    )
+
+
+@pytest.mark.slow
+def test_synthetic_mask_recall_and_precision_of_hand_and_arm_pixels(synthetic_policy_frames):
+    frames = synthetic_policy_frames
+    hits = masked = true = 0
+    for k, truth in zip(frames["chosen"], frames["truth_masks"], strict=True):
+        mask = _frame_mask(frames, k)
+        hits, masked, true = hits + (mask & truth).sum(), masked + mask.sum(), true + truth.sum()
+    assert hits / true >= 0.95
+    assert hits / masked >= 0.7
+
+
+@pytest.mark.slow
+def test_synthetic_plate_inpainting_matches_the_hand_free_render(synthetic_policy_frames):
+    frames = synthetic_policy_frames
+    arrays, K = frames["arrays"], frames["K"]
+    plates = [
+        BackgroundPlate(
+            frames["images"][k],
+            ~_frame_mask(frames, k),
+            CameraView(K, arrays.T_world_camera[k]),
+        )
+        for k in frames["plates"]
+    ]
+    # The table top from ground truth here; the pipeline places it under the triangulated
+    # object keypoints (`horizontal_plane`). MPS drift (a few mm) separates the two worlds.
+    plane = Plane(np.array([0.0, 0.0, 1.0]), frames["table_height_m"])
+    inpainter = PlateInpainter(plates, plane, InpaintParams())
+    errors = []
+    for k, hand_free in zip(frames["chosen"], frames["hand_free"], strict=True):
+        mask = _frame_mask(frames, k)
+        out = inpainter.inpaint(frames["images"][k], mask, CameraView(K, arrays.T_world_camera[k]))
+        errors.append(_masked_mae(out, hand_free, mask))
+    assert max(errors) <= 20
+
+
+@pytest.mark.slow
+def test_synthetic_gripper_jaw_midpoint_on_projected_ee_in_every_frame(synthetic_policy_frames):
+    from tasks.retarget import retarget_hands
+
+    arrays, K = synthetic_policy_frames["arrays"], synthetic_policy_frames["K"]
+    result = retarget_hands(arrays.landmarks_world, arrays.confidence, arrays.valid)
+    T_cam_ee = np.einsum("nij,nhjk->nhik", np.linalg.inv(arrays.T_world_camera), result.T_world_ee)
+    worst = 0.0
+    for n, hand in zip(*np.nonzero(result.valid), strict=True):
+        ee_uv, in_front = project_points(T_cam_ee[n, hand, :3, 3], K)
+        inside = in_front and 0 <= ee_uv[0] < WIDTH and 0 <= ee_uv[1] < HEIGHT
+        if inside:
+            jaws = jaw_centres_px(T_cam_ee[n, hand], result.grasp[n, hand], K, PARAMS.render)
+            worst = max(worst, float(np.linalg.norm(jaws.mean(axis=0) - ee_uv)))
+    assert 0 < worst <= 3.0
