@@ -13,6 +13,7 @@ from contextlib import contextmanager
 from prefect.settings import (
     PREFECT_HOME,
     PREFECT_SERVER_ANALYTICS_ENABLED,
+    PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS,
     temporary_settings,
 )
 
@@ -22,6 +23,11 @@ from storage.settings import Settings
 @contextmanager
 def local_prefect(settings: Settings) -> Iterator[None]:
     with temporary_settings(
-        {PREFECT_HOME: settings.path("prefect").resolve(), PREFECT_SERVER_ANALYTICS_ENABLED: False}
+        {
+            PREFECT_HOME: settings.path("prefect").resolve(),
+            PREFECT_SERVER_ANALYTICS_ENABLED: False,
+            # The temporary server needs 10-20 s to start on two busy cores (20 s is the default).
+            PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS: 180,
+        }
     ):
         yield

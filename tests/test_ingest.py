@@ -524,3 +524,26 @@ def test_cli_reports_a_rejection_as_one_error_line(
     assert "Traceback" not in result.output
     listed = json.loads(CliRunner().invoke(app, ["recordings", "--json"]).stdout)
     assert [(r["status"], r["error"] in errors[0]) for r in listed] == [("rejected", True)]
+
+
+@pytest.mark.slow
+def test_two_humanego_ingest_commands_at_once_register_each_upload_once(
+    aria_upload: Path, task_inbox: Path, data_settings: Settings
+) -> None:
+    """Two CLI runs, each with its own temporary Prefect server on one PREFECT_HOME."""
+    for i in range(3):
+        shutil.copy2(aria_upload / "recording.vrs", task_inbox / f"take{i}.vrs")
+        shutil.copytree(aria_upload / "mps_recording_vrs", task_inbox / f"mps_take{i}_vrs")
+        with (task_inbox / f"mps_take{i}_vrs" / "slam" / "summary.json").open("a") as f:
+            f.write(" " * (i + 1))
+    humanego = Path(sys.executable).parent / "humanego"
+    runs = [
+        subprocess.Popen([humanego, "ingest"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        for _ in range(2)
+    ]
+    outputs = [run.communicate(timeout=540) for run in runs]
+    assert [run.returncode for run in runs] == [0, 0], [err[-2000:] for _, err in outputs]
+    registry = Registry.from_settings(data_settings)
+    assert len(registry.recordings(status="accepted")) == 3
+    assert list(task_inbox.iterdir()) == []
+    registry.close()
