@@ -18,7 +18,7 @@ from scipy.interpolate import PchipInterpolator
 from scipy.spatial.transform import Rotation, Slerp
 
 from schemas.errors import UnknownTaskError
-from schemas.geometry import gram_schmidt, invert_T, make_T
+from schemas.geometry import gram_schmidt, invert_T, make_T, transform_points
 from sim_eval.human import landmarks_world, opening_for_tip_distance, pinch_frame_local
 from sim_eval.scenes import PLATE_THICKNESS, SceneLayout
 
@@ -113,6 +113,8 @@ class Demonstration:
     T_pinch_object: np.ndarray  # croissant in the pinch frame while held
     sway: np.ndarray  # (K, 4) head sway sinusoids: amplitude, freq Hz, phase, channel
     tremor: np.ndarray  # (K, 4) hand tremor sinusoids: amplitude, freq Hz, phase, axis
+    # Until the first hand keyframe the resting hand moves with the body (walk-in, sweep).
+    T_body_rest: np.ndarray
     mirror_hand: bool = False
 
     # --- head ------------------------------------------------------------------------------
@@ -166,9 +168,14 @@ class Demonstration:
         for j in np.unique(seg):
             idx = seg == j
             R[idx] = Slerp([0.0, 1.0], rots[[j, j + 1]])(s[idx]).as_matrix()
+        T = make_T(R, pos)
+        resting = t < kt[0]
+        if resting.any():
+            T[resting] = body_frame(self.T_world_rgb(t[resting])) @ self.T_body_rest
+            op[resting] = self.hand_keys[0].opening
         for amp, freq, phase, axis in self.tremor:
-            pos[:, int(axis)] += amp * np.sin(2 * np.pi * freq * t + phase)
-        return make_T(R, pos), op
+            T[:, int(axis), 3] += amp * np.sin(2 * np.pi * freq * t + phase)
+        return T, op
 
     def hand(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Right hand (N, 21, 3) world landmarks, (N, 3) elbow and (N, 3) shoulder positions."""
@@ -199,16 +206,22 @@ class Demonstration:
         return poses
 
 
-def shoulder_position(
-    T_world_rgb: np.ndarray, offset: tuple[float, float, float] = (0.19, -0.06, -0.22)
-) -> np.ndarray:
-    """(N, 3) right shoulder: follows the head's yaw only (the torso does not pitch with it)."""
+SHOULDER_IN_BODY = np.array([0.19, -0.06, -0.22])  # right shoulder from the eye: right, fwd, up
+
+
+def body_frame(T_world_rgb: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) the torso at the eye: x right, y forward, z up; follows the head's yaw only."""
     forward = T_world_rgb[:, :3, 2].copy()
     forward[:, 2] = 0.0
     forward /= np.maximum(np.linalg.norm(forward, axis=-1, keepdims=True), 1e-9)
     right = np.stack([forward[:, 1], -forward[:, 0], np.zeros(len(forward))], axis=-1)
-    ox, oy, oz = offset
-    return T_world_rgb[:, :3, 3] + ox * right + oy * forward + np.array([0.0, 0.0, oz])
+    up = np.broadcast_to([0.0, 0.0, 1.0], right.shape)
+    return make_T(np.stack([right, forward, up], axis=-1), T_world_rgb[:, :3, 3])
+
+
+def shoulder_position(T_world_rgb: np.ndarray) -> np.ndarray:
+    """(N, 3) right shoulder (the torso does not pitch with the head)."""
+    return transform_points(body_frame(T_world_rgb), SHOULDER_IN_BODY)
 
 
 def _elbow(shoulder: np.ndarray, wrist: np.ndarray) -> np.ndarray:
@@ -311,7 +324,7 @@ def script_serve_bread(
 
     T_head_manip = make_T(_view_rotation(manip_ypr)[0] @ _R_VIEW_RGB, keys[-1].pos)
     shoulder = shoulder_position(T_head_manip[None])[0]
-    rest_pos = shoulder + np.array([0.04, 0.05, -0.52])
+    rest_pos = shoulder + np.array([0.04, 0.02, -0.6])  # arm hanging by the side
     R_rest = _pinch_rotation(np.array([0.0, 1.0, 0.0]), np.array([0.1, 0.0, -1.0]))
 
     lift = grasp_point + np.array([0.0, 0.0, _u(rng, hp.lift_height_m)])
@@ -332,8 +345,8 @@ def script_serve_bread(
         hand_keys.append(HandKey(tk, make_T(R, pos), opening))
         return tk
 
-    key(0.0, rest_pos, R_rest, 0.7)
-    key(t_manip + rng.uniform(0.0, 0.3), rest_pos, R_rest, 0.7)
+    key(t_manip, rest_pos, R_rest, 0.7)
+    key(rng.uniform(0.0, 0.3), rest_pos, R_rest, 0.7)
     key(
         dur(rest_pos, via, 0.35, 0.7),
         via,
@@ -406,7 +419,12 @@ def script_serve_bread(
         T_pinch_object=np.eye(4),
         sway=sway,
         tremor=tremor,
+        T_body_rest=np.eye(4),
     )
+    # The resting hand's place in the body frame at the start of manipulation (sway included),
+    # so that it does not jump when the keyframes take over.
+    T_body = body_frame(demo.T_world_rgb(np.array([t_manip])))[0]
+    object.__setattr__(demo, "T_body_rest", invert_T(T_body) @ hand_keys[0].T_world_pinch)
     # The croissant's pose in the pinch frame at the moment of attachment (tremor included).
     T_pinch_at_attach = demo.pinch_pose(np.array([t_attach]))[0][0]
     object.__setattr__(demo, "T_pinch_object", invert_T(T_pinch_at_attach) @ croissant.T)

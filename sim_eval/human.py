@@ -106,22 +106,22 @@ def _two_link_ik(
     return joint, end
 
 
-@cache
-def _pinch_calibration() -> tuple[float, float]:
-    """Tip distances (metres) of the fully open hand and of the closed pinch."""
-    return (
-        float(np.linalg.norm(np.subtract(*_tips(hand_landmarks_local(1.0))))),
-        float(np.linalg.norm(np.subtract(*_tips(hand_landmarks_local(0.0))))),
-    )
-
-
 def _tips(landmarks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return landmarks[THUMB_TIP], landmarks[INDEX_TIP]
 
 
+OPENING_STEPS = 1000  # openings are quantised to 1/1000 (< 0.1 mm at the tips): cacheable
+
+
 def hand_landmarks_local(opening: float, mirror: bool = False) -> np.ndarray:
     """(21, 3) landmarks in the hand frame for an opening in [0 pinched, 1 open]."""
-    s = 1.0 - float(np.clip(opening, 0.0, 1.0))  # 0 open .. 1 pinched
+    step = round(float(np.clip(opening, 0.0, 1.0)) * OPENING_STEPS)
+    return _hand_landmarks_local(step, mirror).copy()
+
+
+@cache
+def _hand_landmarks_local(step: int, mirror: bool) -> np.ndarray:
+    s = 1.0 - step / OPENING_STEPS  # 0 open .. 1 pinched
     lm = np.zeros((NUM_HAND_LANDMARKS, 3))
     lm[WRIST] = 0.0
     lm[PALM_CENTER] = _PALM_CENTER
@@ -160,7 +160,13 @@ def opening_for_tip_distance(distance_m: float) -> float:
 
 def pinch_frame_local(opening: float, mirror: bool = False) -> np.ndarray:
     """(4, 4) T_hand_pinch: origin at the tip midpoint, x thumb tip -> index tip, y ~ fingers."""
-    lm = hand_landmarks_local(opening, mirror)
+    step = round(float(np.clip(opening, 0.0, 1.0)) * OPENING_STEPS)
+    return _pinch_frame_local(step, mirror).copy()
+
+
+@cache
+def _pinch_frame_local(step: int, mirror: bool) -> np.ndarray:
+    lm = _hand_landmarks_local(step, mirror)
     thumb, index = _tips(lm)
     R = gram_schmidt(index - thumb, lm[11] - lm[WRIST])
     return make_T(R, (thumb + index) / 2)

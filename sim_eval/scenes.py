@@ -33,8 +33,9 @@ TABLE_COLOURS: dict[str, tuple[tuple[float, float, float], tuple[float, float, f
     "slate": ((0.22, 0.30, 0.38), (0.36, 0.44, 0.52)),
     "green": ((0.16, 0.32, 0.24), (0.28, 0.46, 0.36)),
     "grey": ((0.30, 0.30, 0.32), (0.46, 0.46, 0.49)),
-    "wall": ((0.45, 0.47, 0.42), (0.58, 0.60, 0.55)),  # muted sage, V below the plate's 170
 }
+FLOOR_RGB = (0.34, 0.33, 0.35)
+WALL_RGB = (0.50, 0.53, 0.47)  # muted sage, V below the plate's 170
 CROISSANT_RGB = (0.80, 0.52, 0.20)  # golden brown: OpenCV HSV about (16, 191, 204)
 CROISSANT_DARK_RGB = (0.58, 0.33, 0.11)
 PLATE_RGB = (0.95, 0.95, 0.93)
@@ -297,18 +298,18 @@ def build_scene_spec(layout: SceneLayout, offscreen_size: int = 1024) -> mujoco.
 
     seed = layout.texture_seed
     table_mat = _add_texture(spec, "table", _table_texture(cond.table_texture, seed), 512, 1.5)
-    floor_mat = _add_texture(spec, "floor", _table_texture("grey", seed + 1), 512, 0.5)
     croissant_mat = _add_texture(spec, "croissant", _croissant_texture(seed + 2), 256, 12.0)
     plate_mat = _add_texture(spec, "plate", _plate_texture(seed + 3), 256, 6.0)
 
     world = spec.worldbody
-    wall_mat = _add_texture(spec, "wall", _table_texture("wall", seed + 4), 512, 0.4)
-    # A plane's third size is its rendering grid spacing: a fine grid costs many quads.
+    # Floor and walls stay untextured: texture sampling dominates the software renderer's cost,
+    # and point tracking needs features on the table and the objects only. A plane's third
+    # size is its rendering grid spacing: a fine grid costs many quads.
     world.add_geom(
         name="floor",
         type=mujoco.mjtGeom.mjGEOM_PLANE,
         size=[ROOM_HALF_SIZE, ROOM_HALF_SIZE, 1.0],
-        material=floor_mat,
+        rgba=[*FLOOR_RGB, 1.0],
     )
     half = ROOM_HALF_SIZE
     walls = ((0, half, 0), (0, -half, np.pi), (half, 0, -np.pi / 2), (-half, 0, np.pi / 2))
@@ -319,7 +320,7 @@ def build_scene_spec(layout: SceneLayout, offscreen_size: int = 1024) -> mujoco.
             size=[half, 0.02, 1.4],
             pos=[x, y, 1.4],
             quat=[np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)],
-            material=wall_mat,
+            rgba=[*WALL_RGB, 1.0],
         )
     cx, cy = layout.table_center_xy
     top = layout.table_height_m

@@ -9,18 +9,23 @@ the seed, so one seed gives identical files.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
+import queue
 import shutil
+import threading
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, Field
+from pydantic import BaseModel
 
 from schemas.constants import NUM_HAND_LANDMARKS, PALM_CENTER
+from schemas.errors import HumanEgoError
 from schemas.geometry import invert_T, transform_points
 from schemas.task_specs import get_task_spec
 from sim_eval.demonstration import PAPER_MODE, Demonstration, DemoParams, script_demonstration
@@ -40,16 +45,18 @@ GENERATOR_NAME = "humanego-synth"
 class SynthParams(BaseModel):
     """Rendering, timing and noise of synthetic uploads (defaults: an Aria Gen1 RGB stream)."""
 
-    width: int = Field(704, description="stored square RGB size; the calibration is rescaled")
+    # Stored square RGB size: projectaria rescales the Gen1 RGB calibration to these only.
+    width: Literal[704, 1408] = 704
     fps: float = 30.0
     # The wide pinhole view warped into the fisheye: covers the calibration's valid radius
     # (about 57 degrees off-axis) with margin; its size sets the detail at the image centre.
-    render_size: int = 560
+    render_size: int = 512
     fovy_deg: float = 124.0
     slam_fps: float = 30.0  # hand tracking rows at SLAM frame times
     slam_offset_ms: float = 11.0  # SLAM frames are not at RGB frame times
     trajectory_hz: float = 1000.0
     crf: int = 20
+    preset: str = "ultrafast"  # libx264: encoding costs about as much as rendering otherwise
     noise: NoiseParams = NoiseParams()
     demo: DemoParams = DemoParams()
     condition: SceneCondition | None = None
@@ -88,28 +95,60 @@ def _in_view(camera, T_world_rgb: np.ndarray, points_world: np.ndarray) -> np.nd
     return out
 
 
-def _frames(
-    renderer: HeadCameraRenderer,
+def _render_frames(
+    make_renderer: Callable[[], HeadCameraRenderer],
     T_world_rgb: np.ndarray,
     hands: dict[str, np.ndarray],
     objects: dict[str, np.ndarray],
     progress: Callable[[], None] | None,
 ) -> Iterator[np.ndarray]:
-    for k in range(len(T_world_rgb)):
-        renderer.set_state(
-            T_world_rgb[k],
-            {
-                "right": (
-                    hands["right_landmarks_world"][k],
-                    hands["right_elbow_world"][k],
-                    hands["right_shoulder_world"][k],
-                )
-            },
-            {name: poses[k] for name, poses in objects.items()},
-        )
-        yield renderer.render_rgb()
-        if progress is not None:
-            progress()
+    """Stored frames in order, rendered in a second thread so that encoding overlaps rendering.
+
+    The renderer is created in that thread: an EGL context belongs to the thread that made it.
+    """
+    frames: queue.Queue = queue.Queue(maxsize=6)
+    stop = threading.Event()
+
+    def work() -> None:
+        try:
+            renderer = make_renderer()
+            try:
+                for k in range(len(T_world_rgb)):
+                    if stop.is_set():
+                        return
+                    renderer.set_state(
+                        T_world_rgb[k],
+                        {
+                            "right": (
+                                hands["right_landmarks_world"][k],
+                                hands["right_elbow_world"][k],
+                                hands["right_shoulder_world"][k],
+                            )
+                        },
+                        {name: poses[k] for name, poses in objects.items()},
+                    )
+                    frames.put(renderer.render_rgb())
+            finally:
+                renderer.close()
+            frames.put(None)
+        except BaseException as error:  # re-raised in the consuming thread
+            frames.put(error)
+
+    thread = threading.Thread(target=work, name="synth-render", daemon=True)
+    thread.start()
+    try:
+        while (item := frames.get()) is not None:
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+            if progress is not None:
+                progress()
+    finally:
+        stop.set()
+        while thread.is_alive():  # unblock a producer waiting on a full queue
+            with contextlib.suppress(queue.Empty):
+                frames.get(timeout=0.05)
+        thread.join()
 
 
 def generate_episode(
@@ -219,13 +258,11 @@ def generate_episode(
     )
     mps_format.write_hand_summary(mps / mps_format.HAND_SUMMARY_JSON, confidence)
 
-    renderer = HeadCameraRenderer(layout, calibration_json, p.width, p.render_size, p.fovy_deg)
-    try:
-        written = frames_format.write_rgb_video(
-            out_dir, _frames(renderer, T_world_rgb, hands, objects, progress), p.fps, crf=p.crf
-        )
-    finally:
-        renderer.close()
+    def make_renderer() -> HeadCameraRenderer:
+        return HeadCameraRenderer(layout, calibration_json, p.width, p.render_size, p.fovy_deg)
+
+    images = _render_frames(make_renderer, T_world_rgb, hands, objects, progress)
+    written = frames_format.write_rgb_video(out_dir, images, p.fps, crf=p.crf, preset=p.preset)
     if written != num_frames:
         raise RuntimeError(f"rendered {written} frames, expected {num_frames}")
 
@@ -285,7 +322,7 @@ def generate_uploads(
     for i in range(episodes):
         existing = inbox_task / episode_name(task, seed, i)
         if existing.exists():
-            raise FileExistsError(f"{existing} exists: choose another --seed or --out")
+            raise HumanEgoError(f"{existing} exists: choose another --seed or --out")
     if workers <= 1 or episodes <= 1:
         paths = []
         for i in range(episodes):

@@ -1,0 +1,54 @@
+"""`humanego synth` (synthetic demonstrations into an inbox) and `humanego preview`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from flows.cli_app import command
+
+
+@command("synth")
+def synth_command(
+    task: str = typer.Option("serve_bread", "--task", help="task name (an inbox subfolder)"),
+    episodes: int = typer.Option(1, "--episodes", min=1, help="number of uploads to write"),
+    seed: int = typer.Option(0, "--seed", help="same seed, identical files"),
+    out: Path = typer.Option(..., "--out", help="inbox root: uploads go to <out>/<task>/"),
+    clean: bool = typer.Option(False, "--clean", help="no MPS noise, drops or drift"),
+    workers: int = typer.Option(2, "--workers", min=1, help="parallel processes"),
+) -> None:
+    """Write synthetic Aria-format demonstrations (frames recordings with ground truth)."""
+    from rich.progress import Progress
+
+    from sim_eval.synth import SynthParams, generate_uploads
+
+    params = SynthParams()
+    with Progress() as progress:
+        bar = progress.add_task(f"{task}: episodes", total=episodes)
+        paths = generate_uploads(
+            task,
+            episodes,
+            seed,
+            out,
+            clean=clean,
+            workers=workers,
+            params=params,
+            on_done=lambda _: progress.advance(bar),
+        )
+    for path in paths:
+        typer.echo(str(path))
+
+
+@command("preview")
+def preview_command(
+    path: Path = typer.Argument(..., help="a recording (frames folder or Aria upload)"),
+    out: Path | None = typer.Option(None, "--out", help="output folder (default: beside PATH)"),
+) -> None:
+    """Write a contact sheet (PNG) and a Rerun recording (.rrd) of one recording."""
+    from sim_eval.preview import write_contact_sheet, write_rrd
+
+    folder = out or path.parent
+    name = path.stem if path.suffix == ".vrs" else path.name
+    typer.echo(str(write_contact_sheet(path, folder / f"{name}_preview.png")))
+    typer.echo(str(write_rrd(path, folder / f"{name}_preview.rrd")))

@@ -1,0 +1,300 @@
+"""Synthetic demonstrations (issue 3): real formats, ground truth that matches the pixels,
+the Serve Bread script's physics, determinism, and the paper's timeline."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import av
+import cv2
+import numpy as np
+import pytest
+from projectaria_tools.core import calibration, mps
+from typer.testing import CliRunner
+
+from schemas.geometry import invert_T, rotation_angle, transform_points
+from schemas.task_specs import SERVE_BREAD
+from sim_eval.demonstration import script_demonstration
+from sim_eval.ground_truth import read_ground_truth, render_ground_truth
+from sim_eval.scenes import SceneCondition, sample_layout
+from sim_eval.synth import SynthParams, generate_uploads
+from tasks.recordings import open_recording
+from tasks.recordings.validate import validate_recording
+from tests.fixtures.synthetic import FAST_PARAMS
+
+DILATE = np.ones((5, 5), np.uint8)  # 2 px of tolerance around a mask
+
+
+def _projected(camera, T_world_rgb: np.ndarray, points_world: np.ndarray) -> list:
+    """Integer pixels (or None) of world points seen from one camera pose."""
+    out = []
+    for p in transform_points(invert_T(T_world_rgb), points_world):
+        uv = camera.project(p) if p[2] > 0.02 else None
+        out.append(None if uv is None else np.round(uv).astype(int))
+    return out
+
+
+def test_projectaria_readers_read_every_generated_file(synthetic_upload: Path) -> None:
+    gt = read_ground_truth(synthetic_upload)
+    num_frames = len(gt.table)
+    duration_s = (gt.array("timestamp_ns")[-1] - gt.array("timestamp_ns")[0]) * 1e-9
+    trajectory = mps.read_closed_loop_trajectory(
+        str(synthetic_upload / "mps/slam/closed_loop_trajectory.csv")
+    )
+    # 1 kHz over the frames plus 50 ms either side.
+    assert abs(len(trajectory) - (duration_s + 0.1) * 1000) <= 2
+    assert all(p.quality_score == 1.0 for p in trajectory[:10])
+    hands = mps.hand_tracking.read_hand_tracking_results(
+        str(synthetic_upload / "mps/hand_tracking/hand_tracking_results.csv")
+    )
+    assert abs(len(hands) - duration_s * 30) <= 2  # one row per 30 Hz SLAM frame
+    assert any(h.right_hand is None for h in hands) and any(h.right_hand for h in hands)
+    assert all(h.left_hand is None for h in hands)
+    device = calibration.device_calibration_from_json_string(
+        (synthetic_upload / "device_calibration.json").read_text()
+    )
+    assert device.get_camera_calib("camera-rgb").get_model_name().name == "FISHEYE624"
+    rows = (synthetic_upload / "rgb_timestamps.csv").read_text().splitlines()
+    assert len(rows) == num_frames + 1
+    with av.open(str(synthetic_upload / "rgb.mp4")) as container:
+        assert sum(1 for _ in container.decode(video=0)) == num_frames
+    capture = cv2.VideoCapture(str(synthetic_upload / "rgb.mp4"))
+    ok, image = capture.read()
+    assert ok and image.shape == (704, 704, 3)
+    capture.release()
+
+
+def test_ingest_validation_accepts_the_upload(synthetic_upload: Path) -> None:
+    summary = validate_recording(synthetic_upload, "serve_bread")
+    assert summary.synthetic and summary.width == summary.height == 704
+    assert summary.tracked_hand_fraction["right"] > 0.7
+    assert summary.tracked_hand_fraction["left"] == 0.0
+    assert (synthetic_upload.parent / f"{synthetic_upload.name}.done").exists()
+
+
+def test_ground_truth_projects_onto_rendered_hand_and_objects(synthetic_upload: Path) -> None:
+    """Through the WRITTEN calibration and trajectory (noise and drift included)."""
+    recording = open_recording(synthetic_upload)
+    camera = recording.rgb_calibration
+    T_world_rgb = recording.T_world_rgb(recording.frame_timestamps_ns)
+    gt = read_ground_truth(synthetic_upload)
+    in_view = gt.array("right_in_view")
+    frames = np.flatnonzero(in_view)[::8]
+    images = render_ground_truth(synthetic_upload, frames)
+    ids = images.segment_ids
+    landmarks = gt.array("right_landmarks_world")
+    hand_ok = []
+    objects_ok = {o.name: [] for o in gt.layout.objects}
+    for j, k in enumerate(frames):
+        seg = images.segmentation[j]
+        hand = cv2.dilate((seg == ids["right_hand"]).astype(np.uint8), DILATE) > 0
+        hits = [
+            hand[v, u]
+            for u, v in filter(
+                lambda x: x is not None, _projected(camera, T_world_rgb[k], landmarks[k])
+            )
+        ]
+        hand_ok.append(len(hits) > 0 and np.mean(hits) >= 0.9)
+        for name in objects_ok:
+            if not gt.array(f"{name}_in_view")[k]:
+                continue
+            (uv,) = _projected(camera, T_world_rgb[k], gt.array(f"{name}_T_world")[k, None, :3, 3])
+            # The centre lies on the object, or on whatever occludes it (hand, the other object).
+            seen = cv2.dilate((seg == ids[name]).astype(np.uint8), DILATE) > 0
+            occluded = seg > 0
+            objects_ok[name].append(
+                uv is not None and bool(seen[uv[1], uv[0]] or occluded[uv[1], uv[0]])
+            )
+    assert len(hand_ok) >= 20
+    assert np.mean(hand_ok) >= 0.95
+    for name, ok in objects_ok.items():
+        assert len(ok) >= 20 and np.mean(ok) >= 0.95, name
+
+
+def test_hand_free_render_shows_the_scene_without_the_human(synthetic_upload: Path) -> None:
+    gt = read_ground_truth(synthetic_upload)
+    k = int(np.flatnonzero(gt.array("right_in_view"))[len(gt.table) // 4])
+    images = render_ground_truth(synthetic_upload, [k])
+    again = render_ground_truth(synthetic_upload, [k])
+    assert np.array_equal(images.segmentation, again.segmentation)  # deterministic
+    hand = images.segmentation[0] == images.segment_ids["right_hand"]
+    assert hand.sum() > 500
+    frame = next(open_recording(synthetic_upload).iter_frames(k, k + 1)).image
+    skin = np.array([222, 168, 140])
+    # Where the hand was, the recorded frame shows skin and the hand-free render does not.
+    assert (
+        np.abs(frame[hand].astype(int) - skin).sum(-1).mean()
+        < np.abs(images.rgb_without_human[0][hand].astype(int) - skin).sum(-1).mean()
+    )
+
+
+def test_croissant_moves_only_while_pinched_and_ends_on_plate() -> None:
+    for seed in range(12):
+        rng = np.random.default_rng(seed)
+        layout = sample_layout("serve_bread", rng)
+        demo = script_demonstration(layout, rng)
+        t = np.arange(0.0, demo.duration_s, 1 / 30)
+        poses = demo.object_poses(t)
+        croissant, plate = poses["croissant"], poses["plate"]
+        moved = np.r_[False, np.linalg.norm(np.diff(croissant[:, :3, 3], axis=0), axis=-1) > 1e-9]
+        moved |= np.r_[False, rotation_angle(croissant[1:, :3, :3], croissant[:-1, :3, :3]) > 1e-9]
+        grasped = demo.grasped(t)
+        assert not (moved & ~grasped & ~np.r_[False, grasped[:-1]]).any(), seed
+        assert moved.any()
+        assert np.allclose(plate, plate[0])
+        end = croissant[-1, :3, 3] - plate[-1, :3, 3]
+        radius = layout.object("plate").size_m[0] / 2
+        assert np.linalg.norm(end[:2]) < radius - 0.05, seed  # well inside the rim
+        assert 0.0 < end[2] < 0.04, seed  # resting on it, not floating or sunk
+
+
+def test_layout_follows_serve_bread_randomisation() -> None:
+    gaps, depth_diffs = [], []
+    for seed in range(40):
+        layout = sample_layout("serve_bread", np.random.default_rng(seed))
+        croissant, plate = layout.object("croissant").T, layout.object("plate").T
+        assert croissant[0, 3] > plate[0, 3]  # plate left, bread right
+        depth_diffs.append(abs(croissant[1, 3] - plate[1, 3]))
+        gaps.append(croissant[0, 3] - plate[0, 3])
+        assert croissant[2, 3] > layout.table_height_m
+    assert min(depth_diffs) >= 0.03  # never colinear
+    assert max(gaps) - min(gaps) > 0.3  # the 0-50 cm range is used
+    heights = {
+        round(sample_layout("serve_bread", np.random.default_rng(s)).table_height_m, 3)
+        for s in range(5)
+    }
+    assert len(heights) == 5
+
+
+def test_timeline_has_sweep_static_manipulation_and_final_hold(synthetic_upload: Path) -> None:
+    gt = read_ground_truth(synthetic_upload)
+    phase = gt.array("phase")
+    t_s = (gt.array("timestamp_ns") - gt.array("timestamp_ns")[0]) * 1e-9
+    sweep = t_s[phase == "sweep"]
+    assert 1.0 <= sweep[-1] - sweep[0] + 1 / 30 <= 2.1
+    assert (phase == "hold").sum() >= 30
+    assert phase[-1] == "hold" and phase[0] == "walk_in"
+    T = gt.array("T_world_rgb")
+    manip = phase == "manipulation"
+    speed = np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=-1) * 30
+    angular = rotation_angle(T[1:, :3, :3], T[:-1, :3, :3]) * 30
+    assert speed[manip[1:]].max() < 0.03 / 2 and angular[manip[1:]].max() < 0.15 / 2
+    # The scene is static during the sweep: nothing but the camera moves.
+    croissant = gt.array("croissant_T_world")
+    assert np.allclose(croissant[phase == "sweep"], croissant[0])
+    # Hand out of view while walking in: tracking reports -1 there.
+    assert not gt.array("right_in_view")[phase == "walk_in"][:15].any()
+
+
+def test_same_seed_identical_files_and_different_seeds_differ(
+    synthetic_uploads, tmp_path: Path
+) -> None:
+    (first,) = synthetic_uploads(1, seed=11)
+    (again,) = generate_uploads("serve_bread", 1, 11, tmp_path, params=FAST_PARAMS)
+    (other,) = synthetic_uploads(1, seed=12)
+
+    def digests(folder: Path) -> dict[str, str]:
+        return {
+            str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*"))
+            if p.is_file()
+        }
+
+    assert digests(first) == digests(again)
+    a, b = read_ground_truth(first), read_ground_truth(other)
+    assert a.scene["layout"] != b.scene["layout"]
+    assert not np.allclose(
+        a.array("right_landmarks_world")[:200],
+        b.array("right_landmarks_world")[:200],
+        equal_nan=True,
+    )
+
+
+def test_clean_switch_turns_noise_off(synthetic_uploads) -> None:
+    (clean,) = synthetic_uploads(1, seed=7, clean=True)
+    recording = open_recording(clean)
+    gt = read_ground_truth(clean)
+    stamps = gt.array("timestamp_ns")
+    assert np.allclose(recording.T_world_rgb(stamps), gt.array("T_world_rgb"), atol=2e-5)
+    hands = recording.hands(stamps)
+    tracked = hands.valid[:, 1] & gt.array("right_in_view")
+    # Hand rows sit at SLAM times: interpolation to RGB times leaves only motion-sized error.
+    error = np.linalg.norm(
+        hands.landmarks_world[tracked, 1] - gt.array("right_landmarks_world")[tracked], axis=-1
+    )
+    assert np.median(error) < 0.002
+
+
+def test_noise_model_drops_and_perturbs_hand_rows(synthetic_upload: Path) -> None:
+    recording = open_recording(synthetic_upload)
+    gt = read_ground_truth(synthetic_upload)
+    stamps = gt.array("timestamp_ns")
+    hands = recording.hands(stamps)
+    both = hands.valid[:, 1] & gt.array("right_in_view")
+    error = np.linalg.norm(
+        hands.landmarks_world[both, 1] - gt.array("right_landmarks_world")[both], axis=-1
+    )
+    assert 0.002 < np.median(error) < 0.012  # a few millimetres
+    confidence = hands.confidence[:, 1]
+    assert (confidence[gt.array("right_in_view")] < 0).any()  # drops and gaps in view
+
+
+def test_scene_colours_match_the_detector_hints(synthetic_upload: Path) -> None:
+    """The HSV hints of SERVE_BREAD find their own object and little else."""
+    gt = read_ground_truth(synthetic_upload)
+    sweep = np.flatnonzero(gt.array("phase") == "sweep")
+    k = int(sweep[len(sweep) // 2])
+    frame = next(open_recording(synthetic_upload).iter_frames(k, k + 1)).image
+    seg = render_ground_truth(synthetic_upload, [k]).segmentation[0]
+    ids = gt.segment_ids
+    hsv = cv2.cvtColor(frame, cv2.COLOR_RGB2HSV)
+    for obj in SERVE_BREAD.objects:
+        hint = obj.appearance
+        mask = cv2.inRange(hsv, np.array(hint.hsv_low), np.array(hint.hsv_high)) > 0
+        on_object = mask & (seg == ids[obj.name])
+        assert on_object.sum() > 0.5 * (seg == ids[obj.name]).sum(), obj.name
+        assert on_object.sum() > 0.8 * mask.sum(), obj.name
+
+
+def test_other_conditions_build_and_render(tmp_path: Path) -> None:
+    params = FAST_PARAMS.model_copy(
+        update={
+            "condition": SceneCondition(table_texture="green", light_intensity=0.7, distractors=2)
+        }
+    )
+    from sim_eval.synth import generate_episode
+
+    path = generate_episode("serve_bread", 3, tmp_path / "upload", params)
+    assert read_ground_truth(path).layout.condition.distractors == 2
+
+
+def test_default_parameters_write_a_valid_upload(tmp_path: Path) -> None:
+    """The default path (full pinhole size) that `humanego synth` uses."""
+    (path,) = generate_uploads("serve_bread", 1, 5, tmp_path, params=SynthParams())
+    assert validate_recording(path, "serve_bread").num_frames == len(read_ground_truth(path).table)
+
+
+def test_cli_synth_and_preview(synthetic_upload: Path, tmp_path: Path) -> None:
+    from flows.cli import app
+
+    runner = CliRunner()
+    result = runner.invoke(app, ["preview", str(synthetic_upload), "--out", str(tmp_path)])
+    assert result.exit_code == 0, result.output
+    sheet = cv2.imread(str(tmp_path / f"{synthetic_upload.name}_preview.png"))
+    assert sheet is not None and sheet.shape[0] > 704
+    assert (tmp_path / f"{synthetic_upload.name}_preview.rrd").stat().st_size > 100_000
+    result = runner.invoke(app, ["synth", "--task", "nope", "--out", str(tmp_path)])
+    assert result.exit_code == 1 and "unknown task" in result.output
+
+
+@pytest.mark.slow
+def test_cli_synth_writes_uploads_with_done_markers(tmp_path: Path) -> None:
+    from flows.cli import app
+
+    result = CliRunner().invoke(
+        app, ["synth", "--episodes", "2", "--seed", "1", "--out", str(tmp_path)]
+    )
+    assert result.exit_code == 0, result.output
+    names = sorted(p.name for p in (tmp_path / "serve_bread").iterdir())
+    assert len([n for n in names if n.endswith(".done")]) == 2
