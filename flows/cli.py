@@ -2,6 +2,7 @@
 
 import flows.cli_ingest  # noqa: F401
 import flows.cli_preprocess  # noqa: F401
+import flows.cli_synth  # noqa: F401
 from flows.cli_app import app
 
 # Each module registers its subcommands on `app` when imported.
