@@ -68,13 +68,16 @@ class RetargetParams(BaseModel, frozen=True):
     # Ours: run the EMA forward then backward. Offline preprocessing need not be causal, and a
     # causal EMA at 0.15 lags the hand by (1 - a) / a = 5.7 frames (7 deg at 40 deg/s).
     ema_zero_phase: bool = True
-    # Closed and fully-open fingertip distances, "calibrated per user" (eq. grasp); ours.
-    d_min_m: float = Field(0.015, ge=0)
-    d_max_m: float = Field(0.08, gt=0)
+    # Closed and fully-open fingertip distances, "calibrated per user" (eq. grasp); ours:
+    # fingertip keypoints sit in the finger pads, so touching tips are about 2.5 cm apart.
+    d_min_m: float = Field(0.025, ge=0)
+    d_max_m: float = Field(0.095, gt=0)
     # The paper names the median filter and a "short" flicker pass without sizes; ours.
     median_filter_frames: int = Field(5, ge=1)
     min_grasp_run_frames: int = Field(5, ge=1)
-    closed_below: float = Field(0.5, gt=0, lt=1)  # g below this = closed (binarisation)
+    # g below this = closed (binarisation); ours: 0.65 is a 7 cm tip distance, so a pinch
+    # across a 6.5 cm-wide object (a croissant) still counts as closed.
+    closed_below: float = Field(0.65, gt=0, lt=1)
 
     @model_validator(mode="after")
     def _check(self) -> RetargetParams:

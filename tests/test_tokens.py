@@ -24,7 +24,12 @@ from schemas.constants import (
 from schemas.errors import StageError
 from schemas.geometry import T_from_pose9, invert_T, make_T, rot6d_from_matrix, transform_points
 from tasks.latching import latch_objects
-from tasks.retarget import grasp_from_landmarks, gripper_pose_from_keypoints, retarget_hands
+from tasks.retarget import (
+    RetargetParams,
+    grasp_from_landmarks,
+    gripper_pose_from_keypoints,
+    retarget_hands,
+)
 from tasks.tokens import (
     build_actions,
     build_tokens,
@@ -79,7 +84,9 @@ def recording():
     )
     # One object where the left hand first closes, one far away.
     clean = clean_hands(150, 12)
-    onset = int(np.argmax(grasp_from_landmarks(clean.landmarks_world[:, 0], 0.015, 0.08) < 0.5))
+    p = RetargetParams()
+    g = grasp_from_landmarks(clean.landmarks_world[:, 0], p.d_min_m, p.d_max_m)
+    onset = int(np.argmax(g < p.closed_below))
     p_grip = gripper_pose_from_keypoints(clean.landmarks_world[onset, 0])[:3, 3]
     objects = np.stack([make_T(np.eye(3), p_grip + 0.01), _random_T(rng, ())])
     return seq, T_world_rgb, objects
