@@ -11,7 +11,8 @@ The mask is built from generic camera-frame capsules and polygons, so a robot ar
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -21,7 +22,7 @@ from pydantic import BaseModel, Field
 from schemas.constants import INDEX_MCP, NUM_HAND_LANDMARKS, THUMB_MCP, WRIST
 from schemas.errors import StageError
 from schemas.geometry import invert_T, transform_points
-from tasks.perception.inpaint import CameraView, Inpainter, InpaintParams
+from tasks.perception.inpaint import BackgroundPlate, CameraView, Inpainter, InpaintParams
 from tasks.render import RenderParams, project_points, render_observation
 
 # Sub-pixel precision of cv2 drawing: coordinates are fixed point with this many fraction bits.
@@ -268,6 +269,80 @@ def make_policy_image(
     )
 
 
+@dataclass(frozen=True)
+class VisualFrame:
+    """One frame through the stage: what the preview shows side by side."""
+
+    raw: np.ndarray  # (H, W, 3) uint8 undistorted frame
+    mask: np.ndarray  # (H, W) bool hand-arm mask
+    inpainted: np.ndarray
+    rendered: np.ndarray  # the policy image (dataset image column)
+
+
+def background_plates(
+    images: Iterable[np.ndarray],
+    K: np.ndarray,
+    T_world_cam: np.ndarray,
+    landmarks_world: np.ndarray,
+    params: VisualParams,
+) -> list[BackgroundPlate]:
+    """Plates from scene-sweep frames (paper E.1: the table seen before the hands reach in),
+    each with its own hand-arm mask kept out. T_world_cam: (S, 4, 4); landmarks: (S, 2, 21, 3)."""
+    plates = []
+    for image, T, landmarks in zip(images, T_world_cam, landmarks_world, strict=True):
+        height, width = image.shape[:2]
+        mask = hand_arm_mask(
+            landmarks_in_camera(landmarks, T), up_in_camera(T), K, height, width, params
+        )
+        plates.append(BackgroundPlate(image, ~mask, CameraView(K, T)))
+    return plates
+
+
+def visual_frames(
+    images: Iterable[np.ndarray],
+    K: np.ndarray,
+    T_world_cam: np.ndarray,
+    landmarks_world: np.ndarray,
+    T_world_ee: np.ndarray,
+    ee_valid: np.ndarray,
+    grasp: np.ndarray,
+    closed: np.ndarray,
+    keypoints_world: np.ndarray,
+    params: VisualParams,
+    inpainter: Inpainter,
+) -> Iterator[VisualFrame]:
+    """The visual stage over an episode's frames, streamed (paper 3.2).
+
+    Per frame n: T_world_cam (n, 4, 4); landmarks_world (n, 2, 21, 3), NaN where absent;
+    T_world_ee (n, 2, 4, 4); ee_valid, grasp, closed (n, 2); keypoints_world (n, M, P, 3)
+    per object, NaN-padded (object centres are P = 1).
+    """
+    for n, image in enumerate(images):
+        T_cam_world = invert_T(T_world_cam[n])
+        height, width = image.shape[:2]
+        mask = hand_arm_mask(
+            transform_points(T_cam_world, landmarks_world[n]),
+            up_in_camera(T_world_cam[n]),
+            K,
+            height,
+            width,
+            params,
+        )
+        view = CameraView(K, T_world_cam[n])
+        inpainted = inpainter.inpaint(image, mask, view)
+        rendered = render_observation(
+            inpainted,
+            T_cam_world @ T_world_ee[n],
+            ee_valid[n],
+            grasp[n],
+            closed[n],
+            list(transform_points(T_cam_world, keypoints_world[n])),
+            K,
+            params.render,
+        )
+        yield VisualFrame(image, mask, inpainted, rendered)
+
+
 def mask_overlay(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """The frame dimmed, with the mask in red: what the preview's mask panel shows."""
     out = (image.astype(np.uint16) * 2 // 5).astype(np.uint8)
@@ -278,15 +353,14 @@ def mask_overlay(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 
 def write_episode_preview(
-    frames: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
+    frames: Iterable[VisualFrame],
     mp4_path: Path,
     rrd_path: Path,
     fps: float,
 ) -> int:
     """Write a side-by-side MP4 (raw | mask | inpainted | rendered) and a Rerun `.rrd`.
 
-    `frames` yields (raw, mask, inpainted, rendered) per frame: three (H, W, 3) uint8 RGB
-    images and an (H, W) bool mask, streamed so no episode is held in memory. Returns the
+    `frames` is streamed (from `visual_frames`), so no episode is held in memory. Returns the
     number of frames written.
     """
     import av
@@ -299,7 +373,8 @@ def write_episode_preview(
     count = 0
     with av.open(str(mp4_path), mode="w") as container:
         stream = None
-        for raw, mask, inpainted, rendered in frames:
+        for frame in frames:
+            raw, mask, inpainted, rendered = frame.raw, frame.mask, frame.inpainted, frame.rendered
             panels = np.concatenate([raw, mask_overlay(raw, mask), inpainted, rendered], axis=1)
             if stream is None:
                 stream = container.add_stream("libx264", rate=round(fps))

@@ -26,10 +26,12 @@ from tasks.perception.inpaint import (
 from tasks.render import jaw_centres_px, project_points
 from tasks.visual import (
     VisualParams,
+    background_plates,
     hand_arm_mask,
     landmarks_in_camera,
     make_policy_image,
     up_in_camera,
+    visual_frames,
     write_episode_preview,
 )
 from tests.fixtures.visual import (
@@ -208,11 +210,69 @@ def test_jpeg_round_trip_keeps_the_policy_image():
     assert np.abs(decoded.astype(int) - image.astype(int)).mean() < 4
 
 
+def _episode(table_views, n: int):
+    """n frames of the hand sliding right across the table, with its gripper and a keypoint."""
+    view = table_views["view"]
+    T_world_cam = np.repeat(view.T_world_cam[None], n, axis=0)
+    landmarks_cam = np.stack(
+        [hands(hand_landmarks_cam(default_hand_pose(-0.05 + 0.03 * i), 0.3)) for i in range(n)]
+    )
+    images = [draw_arm(table_views["background"], lm, K_POLICY)[0] for lm in landmarks_cam]
+    R, t = view.T_world_cam[:3, :3], view.T_world_cam[:3, 3]
+    landmarks_world = landmarks_cam @ R.T + t
+    T_world_ee = np.repeat(
+        np.stack([np.eye(4), view.T_world_cam @ make_T(np.eye(3), [0, 0, 0.4])])[None], n, axis=0
+    )
+    keypoints_world = np.tile(t + R @ [0.05, 0.05, 0.5], (n, 1, 1, 1))  # one object, one point
+    flags = np.tile([False, True], (n, 1))
+    return images, T_world_cam, landmarks_world, T_world_ee, flags, keypoints_world
+
+
+def test_episode_frames_match_the_per_frame_functions(table_views):
+    images, T_world_cam, landmarks_world, T_world_ee, valid, keypoints = _episode(table_views, 3)
+    grasp, closed = np.full((3, 2), 0.6), np.zeros((3, 2), bool)
+    inpainter = make_inpainter(InpaintParams(backend="opencv"))
+    frames = list(
+        visual_frames(
+            iter(images), K_POLICY, T_world_cam, landmarks_world, T_world_ee, valid, grasp,
+            closed, keypoints, PARAMS, inpainter,
+        )
+    )  # fmt: skip
+    view = table_views["view"]
+    for n, frame in enumerate(frames):
+        mask = hand_arm_mask(
+            landmarks_in_camera(landmarks_world[n], view.T_world_cam),
+            up_in_camera(view.T_world_cam),
+            K_POLICY,
+            HEIGHT,
+            WIDTH,
+            PARAMS,
+        )
+        np.testing.assert_array_equal(frame.mask, mask)
+        T_cam_ee = np.linalg.inv(view.T_world_cam) @ T_world_ee[n]
+        keypoints_cam = [np.array([[0.05, 0.05, 0.5]])]
+        expected = make_policy_image(
+            images[n], mask, T_cam_ee, valid[n], grasp[n], closed[n], keypoints_cam, view,
+            PARAMS, inpainter,
+        )  # fmt: skip
+        assert np.abs(frame.rendered.astype(int) - expected).max() <= 1
+
+
+def test_sweep_plates_keep_their_own_hand_out(table_views):
+    images, T_world_cam, landmarks_world, *_ = _episode(table_views, 2)
+    plates = background_plates(images, K_POLICY, T_world_cam, landmarks_world, PARAMS)
+    for image, plate in zip(images, plates, strict=True):
+        skin = np.abs(image.astype(int) - table_views["background"]).sum(axis=2) > 0
+        assert skin.any() and not (skin & plate.valid).any()
+
+
 def test_preview_writes_side_by_side_video_and_rerun_file(tmp_path, table_views):
-    landmarks = hand_landmarks_cam(default_hand_pose(), 0.2)
-    raw, _ = draw_arm(table_views["background"], hands(landmarks), K_POLICY)
-    mask = hand_arm_mask(hands(landmarks), UP_CAM, K_POLICY, HEIGHT, WIDTH, PARAMS)
-    frames = ((raw, mask, table_views["background"], table_views["background"]) for _ in range(5))
+    images, T_world_cam, landmarks_world, T_world_ee, valid, keypoints = _episode(table_views, 5)
+    frames = visual_frames(
+        iter(images), K_POLICY, T_world_cam, landmarks_world, T_world_ee, valid,
+        np.full((5, 2), 0.5), np.zeros((5, 2), bool), keypoints, PARAMS,
+        make_inpainter(InpaintParams(backend="opencv")),
+    )  # fmt: skip
     mp4, rrd = tmp_path / "preview.mp4", tmp_path / "preview.rrd"
     assert write_episode_preview(frames, mp4, rrd, fps=30) == 5
     with av.open(str(mp4)) as container:
