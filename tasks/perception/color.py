@@ -29,7 +29,12 @@ class GrabCutParams(BaseModel):
     box_margin_frac: float = Field(0.08, ge=0.0)
     # Background context around the grown box that GrabCut models as "surely background".
     context_frac: float = Field(0.25, gt=0.0)
-    # GrabCut runs on a crop scaled so that its long side is at most this (speed on CPU).
+    # ... but at least this many pixels of it, so that a small object keeps a background.
+    min_context_px: int = Field(8, ge=1)
+    # GrabCut runs on a crop scaled so that its long side lies between these: at most the
+    # maximum for speed on CPU, at least the minimum so that a small object has enough pixels
+    # for its colour model.
+    min_side_px: int = Field(96, ge=16)
     max_side_px: int = Field(256, ge=32)
 
 
@@ -103,15 +108,18 @@ class GrabCutSegmenter:
         height, width = image.shape[:2]
         x0, y0, x1, y1 = box_xyxy
         grow_x, grow_y = p.box_margin_frac * (x1 - x0), p.box_margin_frac * (y1 - y0)
-        ctx_x, ctx_y = p.context_frac * (x1 - x0), p.context_frac * (y1 - y0)
+        ctx_x = max(p.context_frac * (x1 - x0), p.min_context_px)
+        ctx_y = max(p.context_frac * (y1 - y0), p.min_context_px)
         # Crop: the grown box plus background context, clipped to the image.
         cx0, cy0 = max(0, int(x0 - grow_x - ctx_x)), max(0, int(y0 - grow_y - ctx_y))
         cx1 = min(width, int(np.ceil(x1 + grow_x + ctx_x)))
         cy1 = min(height, int(np.ceil(y1 + grow_y + ctx_y)))
         crop = np.ascontiguousarray(image[cy0:cy1, cx0:cx1])  # colour order is irrelevant to GMMs
-        scale = min(1.0, p.max_side_px / max(crop.shape[:2]))
-        if scale < 1.0:
-            crop = cv2.resize(crop, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        long_side = max(crop.shape[:2])
+        scale = float(np.clip(1.0, p.min_side_px / long_side, p.max_side_px / long_side))
+        if scale != 1.0:
+            interpolation = cv2.INTER_AREA if scale < 1.0 else cv2.INTER_LINEAR
+            crop = cv2.resize(crop, None, fx=scale, fy=scale, interpolation=interpolation)
         init = np.full(crop.shape[:2], cv2.GC_BGD, np.uint8)
         bx0, by0 = int((x0 - grow_x - cx0) * scale), int((y0 - grow_y - cy0) * scale)
         bx1 = int(np.ceil((x1 + grow_x - cx0) * scale))
@@ -120,7 +128,7 @@ class GrabCutSegmenter:
         background, foreground = np.zeros((1, 65)), np.zeros((1, 65))
         cv2.grabCut(crop, init, None, background, foreground, p.iterations, cv2.GC_INIT_WITH_MASK)
         fg = ((init == cv2.GC_FGD) | (init == cv2.GC_PR_FGD)).astype(np.uint8)
-        if scale < 1.0:
+        if scale != 1.0:
             fg = cv2.resize(fg, (cx1 - cx0, cy1 - cy0), interpolation=cv2.INTER_NEAREST)
         mask = np.zeros((height, width), bool)
         mask[cy0:cy1, cx0:cx1] = fg > 0

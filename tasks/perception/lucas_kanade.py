@@ -26,7 +26,7 @@ class LucasKanadeParams(BaseModel):
     fb_max_error_px: float = Field(1.0, gt=0.0)
     # Re-align every step against the first frame (no drift; needs the view to change little
     # over the sequence) instead of only chaining frame to frame (follows large changes).
-    realign_to_first: bool = True
+    realign_to_first: bool = False
 
 
 class LucasKanadeTracker:
