@@ -10,7 +10,7 @@ import os
 from functools import cached_property
 from pathlib import Path
 
-from pydantic import Field
+from pydantic import Field, ValidationError
 from pydantic_settings import (
     BaseSettings,
     PydanticBaseSettingsSource,
@@ -18,10 +18,14 @@ from pydantic_settings import (
     TomlConfigSettingsSource,
 )
 
+from schemas.errors import HumanEgoError
+
 
 def _config_file() -> Path | None:
     explicit = os.environ.get("HUMANEGO_CONFIG")
     if explicit:
+        if not Path(explicit).is_file():
+            raise HumanEgoError(f"HUMANEGO_CONFIG: {explicit}: a TOML file that exists")
         return Path(explicit)
     default = Path("humanego.toml")
     return default if default.exists() else None
@@ -73,5 +77,16 @@ class Settings(BaseSettings):
 
 
 def get_settings() -> Settings:
-    """Settings as the environment says now (no caching: tests change the environment)."""
-    return Settings()
+    """Settings as the environment says now (no caching: tests change the environment).
+
+    A bad value is a user's mistake: one line naming the variable, not a validation dump.
+    """
+    try:
+        return Settings()
+    except ValidationError as error:
+        first = error.errors()[0]
+        name = ".".join(str(part) for part in first["loc"])
+        raise HumanEgoError(
+            f"HUMANEGO_{name.upper()} (or {name} in the config file): {first['msg']}, "
+            f"got {first.get('input')!r}"
+        ) from None
