@@ -248,16 +248,25 @@ def _register(settings, upload, task: str = "serve_bread") -> str:
     return recording_id
 
 
-def _task_states(flow_state) -> dict[str, list[str]]:
-    """Stage name -> the state names of its task runs in one flow run."""
+def _task_states(flow_state, expected_runs: int) -> dict[str, list[str]]:
+    """Stage name -> the state names of its task runs in one flow run.
+
+    Task run states reach the API through events, a moment after the flow returns: poll.
+    """
     flow_run_id = flow_state.state_details.flow_run_id
+    deadline = time.monotonic() + 30
     with get_client(sync_client=True) as client:
-        runs = client.read_task_runs(
-            flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=[flow_run_id]))
-        )
+        while True:
+            runs = client.read_task_runs(
+                flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=[flow_run_id]))
+            )
+            settled = all(r.state_name not in (None, "Running") for r in runs)
+            if (len(runs) == expected_runs and settled) or time.monotonic() > deadline:
+                break
+            time.sleep(0.2)
     states: dict[str, list[str]] = {}
     for run in runs:
-        states.setdefault(run.name.rsplit("-", 1)[0], []).append(run.state.name)
+        states.setdefault(run.name.rsplit("-", 1)[0], []).append(run.state_name)
     return states
 
 
@@ -310,19 +319,23 @@ def test_flow_second_run_is_all_cache_hits_and_a_retarget_change_reruns_only_lat
     second = preprocess(task="serve_bread", return_state=True)
     second_s = time.perf_counter() - start
     assert second.result().dataset_id == summary.dataset_id
-    states = _task_states(second)
-    for stage in ("decode", "retarget", "objects", "rows", "dataset"):
-        assert set(states[stage]) == {"Cached"}, (stage, states[stage])
-    assert states["phases"].count("Cached") == 1  # the failing recording's phases rerun
+    states = _task_states(second, expected_runs=11)
+    # Everything that completed before is a cache hit; only the failing recording's phases
+    # run again (failures are not cached) and its later stages wait for it.
+    assert not any("Completed" in runs for runs in states.values()), states
+    for stage in ("decode", "phases", "retarget", "objects", "rows", "dataset"):
+        assert "Cached" in states[stage], (stage, states[stage])
+    assert states["phases"].count("Failed") == 1
     assert second_s < 0.05 * first_s, (first_s, second_s)
 
     changed = PreprocessParams(retarget=RetargetParams(d_max_m=0.09))
     third = preprocess(task="serve_bread", params=changed, return_state=True)
-    states = _task_states(third)
-    assert set(states["decode"]) == {"Cached"} and set(states["objects"]) == {"Cached"}
-    assert states["phases"].count("Cached") == 1
-    for stage in ("retarget", "rows", "dataset"):
-        assert "Cached" not in states[stage], (stage, states[stage])
+    states = _task_states(third, expected_runs=11)
+    assert set(states["decode"]) == {"Cached"}
+    assert states["phases"] == ["Cached", "Failed"] or states["phases"] == ["Failed", "Cached"]
+    assert states["objects"].count("Cached") == 1 and "Completed" not in states["objects"]
+    assert set(states["retarget"]) == {"Completed"}
+    assert states["rows"].count("Completed") == 1 and states["dataset"] == ["Completed"]
     assert third.result().dataset_id != summary.dataset_id
     registry = Registry.from_settings(data_settings)
     assert len(registered_datasets(registry, task="serve_bread")) == 2
