@@ -46,9 +46,7 @@ def preview_command(
     out: Path | None = typer.Option(None, "--out", help="output folder (default: beside PATH)"),
 ) -> None:
     """Write a contact sheet (PNG) and a Rerun recording (.rrd) of one recording."""
-    from sim_eval.preview import write_contact_sheet, write_rrd
+    from sim_eval.preview import write_preview
 
-    folder = out or path.parent
-    name = path.stem if path.suffix == ".vrs" else path.name
-    typer.echo(str(write_contact_sheet(path, folder / f"{name}_preview.png")))
-    typer.echo(str(write_rrd(path, folder / f"{name}_preview.rrd")))
+    for written in write_preview(path, out or path.parent):
+        typer.echo(str(written))

@@ -30,85 +30,79 @@ def upright(image: np.ndarray) -> np.ndarray:
     return cv2.rotate(image, cv2.ROTATE_90_CLOCKWISE)
 
 
-def write_contact_sheet(
-    recording_path: Path, out_png: Path, tiles: int = 12, cols: int = 4
-) -> Path:
-    """Evenly spaced upright frames in a grid, each labelled with its index and time."""
-    recording = open_recording(recording_path)
-    n = recording.metadata.num_frames
-    wanted = set(np.linspace(0, n - 1, tiles).round().astype(int).tolist())
-    t0 = int(recording.frame_timestamps_ns[0])
-    images = []
-    for frame in recording.iter_frames():
-        if frame.index in wanted:
-            img = np.ascontiguousarray(upright(frame.image))
-            label = f"#{frame.index}  {(frame.timestamp_ns - t0) * 1e-9:.2f} s"
-            cv2.putText(img, label, (8, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 0), 2)
-            images.append(img)
-    while len(images) % cols:
-        images.append(np.zeros_like(images[0]))
-    rows = [np.concatenate(images[i : i + cols], axis=1) for i in range(0, len(images), cols)]
-    out_png = Path(out_png)
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(out_png), cv2.cvtColor(np.concatenate(rows, axis=0), cv2.COLOR_RGB2BGR))
-    return out_png
+def _contact_sheet(tiles: list[np.ndarray], cols: int) -> np.ndarray:
+    tiles = tiles + [np.zeros_like(tiles[0])] * (-len(tiles) % cols)
+    rows = [np.concatenate(tiles[i : i + cols], axis=1) for i in range(0, len(tiles), cols)]
+    return np.concatenate(rows, axis=0)
 
 
-def write_rrd(recording_path: Path, out_rrd: Path, image_every: int = 3) -> Path:
-    """Rerun recording: world camera path, RGB frames (every `image_every`), MPS hand skeletons
-    in the world, and ground-truth object positions for synthetic recordings."""
+def write_preview(
+    recording_path: Path, out_dir: Path, tiles: int = 12, cols: int = 4, image_every: int = 3
+) -> tuple[Path, Path]:
+    """`<name>_preview.png` (evenly spaced upright frames, labelled) and `<name>_preview.rrd`.
+
+    The Rerun recording holds the world camera path and pose, RGB frames (every
+    `image_every`), MPS hand skeletons in the world, and ground-truth object boxes for
+    synthetic recordings. One decoding pass serves both.
+    """
     import rerun as rr
 
+    recording_path = Path(recording_path)
+    name = recording_path.stem if recording_path.suffix == ".vrs" else recording_path.name
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
     recording = open_recording(recording_path)
     stamps = recording.frame_timestamps_ns
     T_world_rgb = recording.T_world_rgb(stamps)
     hands = recording.hands(stamps)
-    gt = (
-        read_ground_truth(recording_path)
-        if (Path(recording_path) / GROUND_TRUTH_DIR).is_dir()
-        else None
-    )
+    synthetic = (recording_path / GROUND_TRUTH_DIR).is_dir()
+    gt = read_ground_truth(recording_path) if synthetic else None
+    objects = [] if gt is None else [(o, gt.array(f"{o.name}_T_world")) for o in gt.layout.objects]
     camera = recording.rgb_calibration
     w, h = (int(v) for v in camera.get_image_size())
     f = float(camera.get_focal_lengths()[0])
+    wanted = set(np.linspace(0, len(stamps) - 1, tiles).round().astype(int).tolist())
 
+    rrd = out_dir / f"{name}_preview.rrd"
     rec = rr.RecordingStream("humanego_preview")
-    out_rrd = Path(out_rrd)
-    out_rrd.parent.mkdir(parents=True, exist_ok=True)
-    rec.save(str(out_rrd))
+    rec.save(str(rrd))
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     rec.log("world/camera_path", rr.LineStrips3D([T_world_rgb[:, :3, 3]], radii=0.003), static=True)
-    frames = recording.iter_frames()
-    for k, t_ns in enumerate(stamps):
-        rec.set_time("device_time", duration=np.timedelta64(int(t_ns - stamps[0]), "ns"))
+    sheet_tiles = []
+    for frame in recording.iter_frames():
+        k = frame.index
+        rec.set_time("device_time", duration=np.timedelta64(int(stamps[k] - stamps[0]), "ns"))
         rec.log(
             "world/camera",
             rr.Transform3D(translation=T_world_rgb[k, :3, 3], mat3x3=T_world_rgb[k, :3, :3]),
         )
-        frame = next(frames)
         if k % image_every == 0:
             rec.log("world/camera/image", rr.Pinhole(focal_length=f, width=w, height=h))
             rec.log("world/camera/image", rr.Image(frame.image).compress(jpeg_quality=80))
+        if k in wanted:
+            tile = np.ascontiguousarray(upright(frame.image))
+            label = f"#{k}  {(stamps[k] - stamps[0]) * 1e-9:.2f} s"
+            cv2.putText(tile, label, (8, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 0), 2)
+            sheet_tiles.append(tile)
         for hand_index, side in enumerate(HANDS):
             if hands.valid[k, hand_index]:
                 lm = hands.landmarks_world[k, hand_index]
-                rec.log(
-                    f"world/hands/{side}",
-                    rr.LineStrips3D([lm[list(c)] for c in _CHAINS], radii=0.002),
-                )
+                strips = [lm[list(chain)] for chain in _CHAINS]
+                rec.log(f"world/hands/{side}", rr.LineStrips3D(strips, radii=0.002))
             else:
                 rec.log(f"world/hands/{side}", rr.Clear(recursive=False))
-        if gt is not None:
-            for obj in gt.layout.objects:
-                T = gt.array(f"{obj.name}_T_world")[k]
-                rec.log(
-                    f"world/objects/{obj.name}",
-                    rr.Boxes3D(
-                        centers=[T[:3, 3]],
-                        half_sizes=[np.asarray(obj.size_m) / 2],
-                        quaternions=[matrix_to_quat_xyzw(T[:3, :3])],
-                        labels=[obj.name],
-                    ),
-                )
+        for obj, poses in objects:
+            T = poses[k]
+            rec.log(
+                f"world/objects/{obj.name}",
+                rr.Boxes3D(
+                    centers=[T[:3, 3]],
+                    half_sizes=[np.asarray(obj.size_m) / 2],
+                    quaternions=[matrix_to_quat_xyzw(T[:3, :3])],
+                    labels=[obj.name],
+                ),
+            )
     rec.flush()
-    return out_rrd
+    png = out_dir / f"{name}_preview.png"
+    cv2.imwrite(str(png), cv2.cvtColor(_contact_sheet(sheet_tiles, cols), cv2.COLOR_RGB2BGR))
+    return png, rrd

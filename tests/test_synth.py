@@ -13,15 +13,16 @@ import pytest
 from projectaria_tools.core import calibration, mps
 from typer.testing import CliRunner
 
+from schemas.constants import PALM_CENTER
 from schemas.geometry import invert_T, rotation_angle, transform_points
 from schemas.task_specs import SERVE_BREAD
 from sim_eval.demonstration import script_demonstration
 from sim_eval.ground_truth import read_ground_truth, render_ground_truth
 from sim_eval.scenes import SceneCondition, sample_layout
-from sim_eval.synth import SynthParams, generate_uploads
+from sim_eval.synth import generate_uploads
 from tasks.recordings import open_recording
 from tasks.recordings.validate import validate_recording
-from tests.fixtures.synthetic import FAST_PARAMS
+from tests.fixtures.synthetic import FAST_PARAMS, SYNTHETIC_SEED
 
 DILATE = np.ones((5, 5), np.uint8)  # 2 px of tolerance around a mask
 
@@ -187,12 +188,8 @@ def test_timeline_has_sweep_static_manipulation_and_final_hold(synthetic_upload:
     assert not gt.array("right_in_view")[phase == "walk_in"][:15].any()
 
 
-def test_same_seed_identical_files_and_different_seeds_differ(
-    synthetic_uploads, tmp_path: Path
-) -> None:
-    (first,) = synthetic_uploads(1, seed=11)
-    (again,) = generate_uploads("serve_bread", 1, 11, tmp_path, params=FAST_PARAMS)
-    (other,) = synthetic_uploads(1, seed=12)
+def test_same_seed_gives_identical_files(synthetic_upload: Path, tmp_path: Path) -> None:
+    (again,) = generate_uploads("serve_bread", 1, SYNTHETIC_SEED, tmp_path)
 
     def digests(folder: Path) -> dict[str, str]:
         return {
@@ -201,20 +198,33 @@ def test_same_seed_identical_files_and_different_seeds_differ(
             if p.is_file()
         }
 
-    assert digests(first) == digests(again)
-    a, b = read_ground_truth(first), read_ground_truth(other)
-    assert a.scene["layout"] != b.scene["layout"]
-    assert not np.allclose(
-        a.array("right_landmarks_world")[:200],
-        b.array("right_landmarks_world")[:200],
-        equal_nan=True,
-    )
+    assert digests(synthetic_upload) == digests(again)
 
 
-def test_clean_switch_turns_noise_off(synthetic_uploads) -> None:
-    (clean,) = synthetic_uploads(1, seed=7, clean=True)
-    recording = open_recording(clean)
-    gt = read_ground_truth(clean)
+def test_different_seeds_give_different_scenes_and_motions() -> None:
+    demos = []
+    for seed in (1, 2):
+        rng = np.random.default_rng(seed)
+        demos.append(script_demonstration(sample_layout("serve_bread", rng), rng))
+    a, b = demos
+    assert a.layout != b.layout
+    t = np.linspace(0.0, min(a.duration_s, b.duration_s), 50)
+    assert np.abs(a.T_world_rgb(t) - b.T_world_rgb(t)).max() > 0.05
+    assert np.abs(a.hand(t)[0] - b.hand(t)[0]).max() > 0.05
+
+
+@pytest.fixture(scope="module")
+def clean_upload(synthetic_uploads) -> Path:
+    """A noise-free upload in another condition (green table, dimmer light, distractors)."""
+    condition = SceneCondition(table_texture="green", light_intensity=0.7, distractors=2)
+    params = FAST_PARAMS.model_copy(update={"condition": condition})
+    return synthetic_uploads(1, seed=3, clean=True, params=params)[0]
+
+
+def test_clean_switch_turns_noise_off(clean_upload: Path) -> None:
+    recording = open_recording(clean_upload)
+    gt = read_ground_truth(clean_upload)
+    assert gt.layout.condition.distractors == 2
     stamps = gt.array("timestamp_ns")
     assert np.allclose(recording.T_world_rgb(stamps), gt.array("T_world_rgb"), atol=2e-5)
     hands = recording.hands(stamps)
@@ -224,6 +234,22 @@ def test_clean_switch_turns_noise_off(synthetic_uploads) -> None:
         hands.landmarks_world[tracked, 1] - gt.array("right_landmarks_world")[tracked], axis=-1
     )
     assert np.median(error) < 0.002
+    assert (hands.confidence[tracked, 1] == 1.0).all()
+
+
+def test_phase_detector_sees_the_timeline(synthetic_upload: Path) -> None:
+    """Appendix E.2 on the written MPS output: MANIP while manipulating, FINISHED at the end."""
+    from tasks.phases import Mode, detect_phases
+
+    recording = open_recording(synthetic_upload)
+    stamps = recording.frame_timestamps_ns
+    palm = recording.hands(stamps).landmarks_world[:, :, PALM_CENTER]
+    modes = detect_phases(stamps, recording.T_world_device(stamps), palm).modes
+    phase = read_ground_truth(synthetic_upload).array("phase")
+    assert np.mean(modes[phase == "manipulation"] == Mode.MANIP) > 0.8
+    assert np.mean(modes[phase == "hold"] == Mode.FINISHED) > 0.7
+    assert not (modes[phase == "sweep"] == Mode.MANIP).any()
+    assert not (modes[phase == "walk_in"] == Mode.MANIP).any()
 
 
 def test_noise_model_drops_and_perturbs_hand_rows(synthetic_upload: Path) -> None:
@@ -255,24 +281,6 @@ def test_scene_colours_match_the_detector_hints(synthetic_upload: Path) -> None:
         on_object = mask & (seg == ids[obj.name])
         assert on_object.sum() > 0.5 * (seg == ids[obj.name]).sum(), obj.name
         assert on_object.sum() > 0.8 * mask.sum(), obj.name
-
-
-def test_other_conditions_build_and_render(tmp_path: Path) -> None:
-    params = FAST_PARAMS.model_copy(
-        update={
-            "condition": SceneCondition(table_texture="green", light_intensity=0.7, distractors=2)
-        }
-    )
-    from sim_eval.synth import generate_episode
-
-    path = generate_episode("serve_bread", 3, tmp_path / "upload", params)
-    assert read_ground_truth(path).layout.condition.distractors == 2
-
-
-def test_default_parameters_write_a_valid_upload(tmp_path: Path) -> None:
-    """The default path (full pinhole size) that `humanego synth` uses."""
-    (path,) = generate_uploads("serve_bread", 1, 5, tmp_path, params=SynthParams())
-    assert validate_recording(path, "serve_bread").num_frames == len(read_ground_truth(path).table)
 
 
 def test_cli_synth_and_preview(synthetic_upload: Path, tmp_path: Path) -> None:
