@@ -16,12 +16,14 @@ Order of operations (the paper lists the rules, not their order; this is ours):
    mode sequence (half before, half after the change).
 5. Hand demotion, with "fast" meaning that for some tracked hand the mean velocity over a
    centred `hand_window_frames` window (net displacement over the window's duration) exceeds
-   `v_hand` (frames without a tracked hand are never fast). By default ("edges") the fast
-   frames at the start and at the end of each MANIP run are demoted to TRANSITION: E.2's
-   purpose, "trimming reaching/retracting motion away from the manipulation core", without
-   cutting a fast transport out of the middle of a demonstration. "frames" demotes every fast
-   MANIP frame, as E.2 states the rule. Demoted frames get no further buffer. MANIP runs left
-   shorter than `min_stop_hold_frames` become TRANSITION (no sliver episodes).
+   `v_hand` (frames without a tracked hand are never fast). By default ("edges") a MANIP
+   frame is demoted to TRANSITION when it lies in a fast stretch that touches the start or the
+   end of its head-stop run (the hand still reaching as the head comes to rest, or already
+   retracting as it starts to move): E.2's purpose, "trimming reaching/retracting motion away
+   from the manipulation core", without cutting a reach or a fast transport out of the middle
+   of a demonstration. "frames" demotes every fast MANIP frame, as E.2 states the rule.
+   Demoted frames get no further buffer. MANIP runs left shorter than
+   `min_stop_hold_frames` become TRANSITION (no sliver episodes).
 6. FINISHED: in the last MANIP run of the recording, the trailing frames in which the head is
    stopped and no tracked hand moves faster than v_stop form the final hold; if they last at
    least `finished_stop_frames` they become FINISHED. Hand stillness is the mean velocity over
@@ -73,7 +75,7 @@ class PhaseParams(BaseModel, frozen=True):
     # Not in the paper: light smoothing of the head speeds against SLAM jitter.
     speed_smoothing_frames: int = Field(5, ge=1)
     # Which fast-hand frames are demoted: "edges" trims reaching/retracting at the start and end
-    # of each MANIP run (E.2's stated purpose); "frames" demotes every fast frame (E.2 literally).
+    # of each head-stop run (E.2's stated purpose); "frames" every fast frame (E.2 literally).
     hand_demotion: Literal["edges", "frames"] = "edges"
 
 
@@ -92,28 +94,25 @@ def runs(flags: np.ndarray) -> list[tuple[int, int]]:
     return [(int(a), int(b) - 1) for a, b in zip(edges[::2], edges[1::2], strict=True)]
 
 
-def _window_mean(values: np.ndarray, n_out: int, lo: int, hi: int) -> np.ndarray:
-    """NaN-aware mean of values[i + lo : i + hi + 1] (clipped) for i < n_out; NaN where empty."""
-    n = len(values)
-    finite = np.isfinite(values)
-    zeros = np.zeros((1, *values.shape[1:]))
-    csum = np.concatenate([zeros, np.cumsum(np.where(finite, values, 0.0), axis=0)])
-    ccount = np.concatenate([zeros, np.cumsum(finite, axis=0)])
-    start = np.clip(np.arange(n_out) + lo, 0, n)
-    stop = np.clip(np.arange(n_out) + hi + 1, start, n)
-    count = ccount[stop] - ccount[start]
-    return np.where(count > 0, (csum[stop] - csum[start]) / np.maximum(count, 1), np.nan)
-
-
 def _window_velocity_norm(per_interval: np.ndarray, window: int) -> np.ndarray:
-    """(N, ...) norm of the mean of the (N-1, ..., 3) interval velocities in each frame's window.
+    """(N, ...) norm of the NaN-aware mean of (N-1, ..., 3) interval velocities per frame window.
 
     Interval k joins frames k and k + 1; a centred window of `window` frames holds
     `window - 1` intervals (a window of 1 frame uses the two intervals next to the frame).
+    Near the ends the window slides inwards rather than shrinking, so that edge frames are not
+    noisier than the rest.
     """
+    n_int = len(per_interval)
+    width = min(max(window - 1, 2), n_int)
     lo = -((window - 1) // 2) if window > 1 else -1
-    hi = lo + max(window - 1, 2) - 1
-    mean = _window_mean(per_interval, len(per_interval) + 1, lo, hi)
+    start = np.clip(np.arange(n_int + 1) + lo, 0, n_int - width)
+    finite = np.isfinite(per_interval)
+    zeros = np.zeros((1, *per_interval.shape[1:]))
+    csum = np.concatenate([zeros, np.cumsum(np.where(finite, per_interval, 0.0), axis=0)])
+    ccount = np.concatenate([zeros, np.cumsum(finite, axis=0)])
+    count = ccount[start + width] - ccount[start]
+    total = csum[start + width] - csum[start]
+    mean = np.where(count > 0, total / np.maximum(count, 1), np.nan)
     return np.linalg.norm(mean, axis=-1)
 
 
@@ -192,14 +191,14 @@ def detect_phases(
 
     hand_speed = hand_window_speed(timestamps_ns, hands, params.hand_window_frames)
     fast = np.max(np.nan_to_num(hand_speed, nan=-np.inf), axis=1) > params.v_hand_mps
-    if params.hand_demotion == "frames":
-        modes[(modes == Mode.MANIP) & fast] = Mode.TRANSITION
-    else:
-        for a, b in runs(modes == Mode.MANIP):
+    if params.hand_demotion == "edges":  # only fast stretches touching a stop run's ends
+        edge = np.zeros_like(fast)
+        for a, b in runs(stop):
             slow = np.flatnonzero(~fast[a : b + 1])
             first, last = (a + slow[0], a + slow[-1]) if len(slow) else (b + 1, b)
-            modes[a:first] = Mode.TRANSITION
-            modes[last + 1 : b + 1] = Mode.TRANSITION
+            edge[a:first] = edge[last + 1 : b + 1] = True
+        fast = edge
+    modes[(modes == Mode.MANIP) & fast] = Mode.TRANSITION
     manip_runs = runs(modes == Mode.MANIP)
     for a, b in manip_runs:
         if b - a + 1 < params.min_stop_hold_frames:
@@ -212,9 +211,6 @@ def detect_phases(
             timestamps_ns[a : b + 1], hands[a : b + 1], params.finished_stop_frames
         )
         hold_fastest = np.max(np.nan_to_num(hold_speed, nan=-np.inf), axis=1)
-        half = params.finished_stop_frames // 2
-        if len(hold_fastest) > 2 * half + 1:  # the last full window stands for the shorter ones
-            hold_fastest[-half:] = hold_fastest[-half - 1]
         still = stop[a : b + 1] & ~(hold_fastest > params.v_stop_mps)
         moving = np.flatnonzero(~still)
         hold_start = a + (moving[-1] + 1 if len(moving) else 0)

@@ -14,4 +14,5 @@ pytest_plugins = [
     "tests.fixtures.prefect",
     "tests.fixtures.visual",
     "tests.fixtures.objects",
+    "tests.fixtures.hands",
 ]

@@ -11,6 +11,7 @@ from scipy.spatial.transform import Rotation
 from schemas.errors import StageError
 from schemas.geometry import invert_T, make_T
 from tasks.latching import NO_HOLDER, Latch, LatchParams, latch_objects
+from tasks.retarget import retarget_hands
 
 
 def _object(x: float, y: float, z: float = 0.0) -> np.ndarray:
@@ -143,3 +144,21 @@ def test_latching_is_equivariant_under_a_change_of_frame(rotvec, shift):
 def test_malformed_object_poses_are_one_clear_error():
     with pytest.raises(StageError, match=r"initial object poses \(3, 4\), expected"):
         Latch(np.zeros((3, 4)))
+
+
+def test_latched_croissant_follows_the_synthetic_transport(synthetic_frames):
+    arrays, truth = synthetic_frames.arrays, synthetic_frames.truth
+    hands = retarget_hands(arrays.landmarks_world, arrays.confidence, arrays.valid)
+    names = [o.name for o in truth.layout.objects]
+    T_true = np.stack([truth.array(f"{name}_T_world") for name in names], axis=1)  # (N, M, 4, 4)
+    result = latch_objects(hands.T_world_ee, hands.grasp_closed, hands.valid, T_true[0])
+    c = names.index("croissant")
+    held = np.flatnonzero(truth.array("right_grasp"))
+    carried = held[result.holder[held, c] == 1]
+    assert len(carried) >= 0.9 * len(held)
+    err = np.linalg.norm(
+        result.T_ref_objects[carried, c, :3, 3] - T_true[carried, c, :3, 3], axis=-1
+    )
+    assert np.abs(err - err[0]).max() <= 0.01
+    final = np.linalg.norm(result.T_ref_objects[-1, c, :3, 3] - T_true[-1, c, :3, 3])
+    assert final <= err[0] + 0.01  # released where the hand put it

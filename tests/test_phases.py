@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from schemas.constants import PALM_CENTER
 from schemas.errors import StageError
 from schemas.geometry import make_T
 from tasks.phases import Mode, PhaseParams, detect_phases, head_speeds, runs
@@ -52,13 +53,15 @@ def _timeline(seed: int = 0, trailing_walk: bool = False):
     seen = labels != "walk"
     hands[seen, 1] = pos[seen] + [0.1, 0.4, -0.5]
     manip_t = np.where(labels == "manip", t - t[labels == "manip"][0], -1.0)
-    reach = (manip_t >= 0.5) & (manip_t < 1.5)  # 0.4 m/s as the head comes to rest
-    hands[reach, 1, 1] += 0.4 * (manip_t[reach] - 0.5)
-    hands[manip_t >= 1.5, 1, 1] += 0.4
+    # A 0.4 m/s reach that starts while the head is still turning and ends 1 s into the stop.
+    manip_t[labels == "turn"] = t[labels == "turn"] - t[labels == "manip"][0]
+    reach = (manip_t >= -0.2) & (manip_t < 1.0)
+    hands[reach, 1, 1] += 0.4 * (manip_t[reach] + 0.2)
+    hands[manip_t >= 1.0, 1, 1] += 0.48
     carry = (manip_t >= 5.0) & (manip_t < 5.5)  # one fast move in the middle, 0.3 m/s
     hands[carry, 1, 2] += 0.3 * (manip_t[carry] - 5.0)
     hands[manip_t >= 5.5, 1, 2] += 0.15
-    slow = manip_t >= 1.5  # otherwise slow manipulation, 5 cm/s circles
+    slow = manip_t >= 1.0  # otherwise slow manipulation, 5 cm/s circles
     hands[slow, 1, 0] += 0.05 / (2 * np.pi * 0.3) * np.sin(2 * np.pi * 0.3 * manip_t[slow])
     hands[labels == "hold", 1] = hands[np.flatnonzero(labels == "manip")[-1], 1]
     hands[:, 1] += rng.normal(scale=0.002, size=(n, 3)) * seen[:, None]  # tracker noise
@@ -150,3 +153,14 @@ def test_non_increasing_timestamps_are_one_clear_error():
     T = np.tile(np.eye(4), (3, 1, 1))
     with pytest.raises(StageError, match="strictly increasing"):
         detect_phases(np.array([0, 10, 10]), T, np.zeros((3, 2, 3)))
+
+
+def test_phases_keep_the_synthetic_manipulation_and_little_else(synthetic_frames):
+    arrays, truth = synthetic_frames.arrays, synthetic_frames.truth
+    palms = np.where(arrays.valid[..., None], arrays.landmarks_world[:, :, PALM_CENTER], np.nan)
+    modes = detect_phases(arrays.timestamps_ns, arrays.T_world_device, palms).modes
+    phase = truth.array("phase")
+    kept = np.isin(modes, [Mode.MANIP, Mode.FINISHED])
+    assert np.mean(kept[phase == "manipulation"]) >= 0.90
+    assert np.mean(~np.isin(phase[kept], ["manipulation", "hold"])) <= 0.03
+    assert (modes[phase == "hold"][-20:] == Mode.FINISHED).all()

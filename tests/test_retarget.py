@@ -155,3 +155,21 @@ def test_wrong_landmark_shape_is_one_clear_error():
 def test_inconsistent_grasp_distances_are_rejected():
     with pytest.raises(ValueError, match="d_max_m must exceed d_min_m"):
         RetargetParams(d_min_m=0.05, d_max_m=0.04)
+
+
+def test_retarget_meets_accuracy_bounds_on_the_synthetic_upload(synthetic_frames):
+    arrays, truth = synthetic_frames.arrays, synthetic_frames.truth
+    params = RetargetParams()
+    result = retarget_hands(arrays.landmarks_world, arrays.confidence, arrays.valid, params)
+    true_lm = truth.array("right_landmarks_world")
+    v = result.valid[:, 1] & np.isfinite(true_lm).all(axis=(1, 2))
+    T_true = gripper_pose_from_keypoints(true_lm[v])
+    T = result.T_world_ee[v, 1]
+    pos = np.linalg.norm(T[:, :3, 3] - T_true[:, :3, 3], axis=-1)
+    rot = np.degrees(rotation_angle(T[:, :3, :3], T_true[:, :3, :3]))
+    closed_true = grasp_from_landmarks(true_lm[v], params.d_min_m, params.d_max_m)
+    assert v.mean() > 0.5
+    assert np.median(pos) <= 0.005 and np.percentile(pos, 95) <= 0.015
+    assert np.median(rot) <= 5.0
+    assert np.mean(result.grasp_closed[v, 1] == (closed_true < params.closed_below)) >= 0.97
+    assert result.grasp_closed[v & truth.array("right_grasp"), 1].all()  # closed while pinching
