@@ -211,6 +211,24 @@ def test_frames_upload_ingests_as_frames(
     assert Path(row.raw_path).name == "synthetic_take" and Path(row.raw_path).is_dir()
 
 
+def test_inbox_on_another_filesystem_is_copied_verified_and_emptied(
+    aria_upload: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, data_settings: Settings
+) -> None:
+    other = _other_filesystem(tmp_path)
+    if other is None:
+        pytest.skip("no second writable filesystem (/dev/shm) for the inbox")
+    inbox = other / f"humanego-inbox-{os.getpid()}-{tmp_path.name}"
+    try:
+        _copy_into(aria_upload, inbox / TASK)
+        monkeypatch.setenv("HUMANEGO_INBOX", str(inbox))
+        [result] = _ingest_all(Settings())
+        assert result.outcome == "accepted"
+        assert result.recording_id == hash_upload(_aria_entries(aria_upload))
+        assert list((inbox / TASK).iterdir()) == []
+    finally:
+        shutil.rmtree(inbox, ignore_errors=True)
+
+
 # --- completeness -------------------------------------------------------------------------------
 
 
