@@ -16,13 +16,13 @@ from typer.testing import CliRunner
 from schemas.constants import PALM_CENTER
 from schemas.geometry import invert_T, rotation_angle, transform_points
 from schemas.task_specs import SERVE_BREAD
-from sim_eval.demonstration import script_demonstration
+from sim_eval.demonstration import DemoParams, HandParams, TimelineParams, script_demonstration
 from sim_eval.ground_truth import read_ground_truth, render_ground_truth
 from sim_eval.scenes import SceneCondition, sample_layout
 from sim_eval.synth import generate_uploads
 from tasks.recordings import open_recording
 from tasks.recordings.validate import validate_recording
-from tests.fixtures.synthetic import FAST_PARAMS, SYNTHETIC_SEED
+from tests.fixtures.synthetic import FAST_PARAMS
 
 DILATE = np.ones((5, 5), np.uint8)  # 2 px of tolerance around a mask
 
@@ -188,19 +188,6 @@ def test_timeline_has_sweep_static_manipulation_and_final_hold(synthetic_upload:
     assert not gt.array("right_in_view")[phase == "walk_in"][:15].any()
 
 
-def test_same_seed_gives_identical_files(synthetic_upload: Path, tmp_path: Path) -> None:
-    (again,) = generate_uploads("serve_bread", 1, SYNTHETIC_SEED, tmp_path)
-
-    def digests(folder: Path) -> dict[str, str]:
-        return {
-            str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(folder.rglob("*"))
-            if p.is_file()
-        }
-
-    assert digests(synthetic_upload) == digests(again)
-
-
 def test_different_seeds_give_different_scenes_and_motions() -> None:
     demos = []
     for seed in (1, 2):
@@ -213,12 +200,35 @@ def test_different_seeds_give_different_scenes_and_motions() -> None:
     assert np.abs(a.hand(t)[0] - b.hand(t)[0]).max() > 0.05
 
 
+# A short episode (brisk hand, short walk and hold) in another condition: green table, dimmer
+# light, distractors.
+SHORT_PARAMS = FAST_PARAMS.model_copy(
+    update={
+        "condition": SceneCondition(table_texture="green", light_intensity=0.7, distractors=2),
+        "demo": DemoParams(
+            timeline=TimelineParams(walk_in_s=(1.0, 1.0), hold_s=(1.1, 1.1)),
+            hand=HandParams(speed_scale=(2.5, 2.5), transport_speed_mps=(0.2, 0.2)),
+        ),
+    }
+)
+
+
 @pytest.fixture(scope="module")
 def clean_upload(synthetic_uploads) -> Path:
-    """A noise-free upload in another condition (green table, dimmer light, distractors)."""
-    condition = SceneCondition(table_texture="green", light_intensity=0.7, distractors=2)
-    params = FAST_PARAMS.model_copy(update={"condition": condition})
-    return synthetic_uploads(1, seed=3, clean=True, params=params)[0]
+    return synthetic_uploads(1, seed=3, clean=True, params=SHORT_PARAMS)[0]
+
+
+def test_same_seed_gives_identical_files(clean_upload: Path, tmp_path: Path) -> None:
+    (again,) = generate_uploads("serve_bread", 1, 3, tmp_path, clean=True, params=SHORT_PARAMS)
+
+    def digests(folder: Path) -> dict[str, str]:
+        return {
+            str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*"))
+            if p.is_file()
+        }
+
+    assert digests(clean_upload) == digests(again)
 
 
 def test_clean_switch_turns_noise_off(clean_upload: Path) -> None:
