@@ -13,6 +13,7 @@ import json
 import os
 import re
 import shutil
+import stat
 import uuid
 from collections.abc import Iterator, Mapping
 from datetime import UTC, datetime
@@ -113,6 +114,9 @@ def remove_partials(folder: Path) -> None:
 def _copy_file(src: str | Path, dest: str | Path) -> None:
     if Path(src).is_symlink():
         os.symlink(os.readlink(src), dest)
+        return
+    if stat.S_ISFIFO(os.lstat(src).st_mode):  # opening one would block: make a new one
+        os.mkfifo(dest)
         return
     with open(src, "rb") as fin, open(dest, "wb") as fout:
         shutil.copyfileobj(fin, fout, CHUNK_BYTES)

@@ -139,6 +139,20 @@ def test_move_across_filesystems_copies_verifies_then_removes_the_source(
         shutil.rmtree(source, ignore_errors=True)
 
 
+def test_move_across_filesystems_recreates_a_fifo_without_opening_it(tmp_path: Path) -> None:
+    other = _other_filesystem(tmp_path)
+    if other is None:
+        pytest.skip("no second writable filesystem (/dev/shm) to move across")
+    source = other / f"humanego-fifo-{os.getpid()}-{tmp_path.name}"
+    source.mkdir()
+    os.mkfifo(source / "pipe")
+    try:
+        move_entry(source, tmp_path / "moved")
+        assert (tmp_path / "moved" / "pipe").is_fifo() and not source.exists()
+    finally:
+        shutil.rmtree(source, ignore_errors=True)
+
+
 def test_move_refuses_to_overwrite(tmp_path: Path) -> None:
     (tmp_path / "a").write_text("a")
     (tmp_path / "b").write_text("b")
