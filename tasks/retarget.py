@@ -32,6 +32,7 @@ Frames outside kept segments have `valid` False, NaN poses and grasp, and `grasp
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -142,18 +143,29 @@ def _fill_linear(values: np.ndarray, known: np.ndarray, fill: np.ndarray) -> np.
 
 
 def _ema_axes(R: np.ndarray, alpha: float) -> np.ndarray:
-    """EMA on the x and y columns of (N, 3, 3) rotations with Gram–Schmidt and sign consistency."""
-    out = np.empty_like(R)
-    x, y = R[0, :, 0], R[0, :, 1]
-    out[0] = R[0]
-    for t in range(1, len(R)):
-        x_new, y_new = R[t, :, 0], R[t, :, 1]
-        x_new = x_new if x_new @ x >= 0 else -x_new
-        y_new = y_new if y_new @ y >= 0 else -y_new
-        frame = gram_schmidt((1 - alpha) * x + alpha * x_new, (1 - alpha) * y + alpha * y_new)
-        x, y = frame[:, 0], frame[:, 1]
-        out[t] = frame
-    return out
+    """EMA on the x and y columns of (N, 3, 3) rotations with Gram–Schmidt and sign consistency.
+
+    A plain-float loop: the recursion is sequential and numpy calls on 3-vectors cost more
+    than the arithmetic.
+    """
+    xs, ys = R[:, :, 0].tolist(), R[:, :, 1].tolist()
+    x, y = xs[0], ys[0]
+    out_x, out_y = [x], [y]
+    beta = 1.0 - alpha
+    for xn, yn in zip(xs[1:], ys[1:], strict=True):
+        sx = alpha if xn[0] * x[0] + xn[1] * x[1] + xn[2] * x[2] >= 0 else -alpha
+        sy = alpha if yn[0] * y[0] + yn[1] * y[1] + yn[2] * y[2] >= 0 else -alpha
+        x = [beta * x[k] + sx * xn[k] for k in range(3)]
+        norm = math.sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2])
+        x = [c / norm for c in x]
+        y = [beta * y[k] + sy * yn[k] for k in range(3)]
+        d = y[0] * x[0] + y[1] * x[1] + y[2] * x[2]
+        y = [y[k] - d * x[k] for k in range(3)]
+        norm = math.sqrt(y[0] * y[0] + y[1] * y[1] + y[2] * y[2])
+        y = [c / norm for c in y]
+        out_x.append(x)
+        out_y.append(y)
+    return gram_schmidt(np.array(out_x), np.array(out_y))
 
 
 def _suppress_flicker(closed: np.ndarray, min_run: int) -> np.ndarray:
