@@ -54,9 +54,10 @@ class DecodeParams(BaseModel, frozen=True):
     # 87° on the robot; at 320 px it is a 160 px focal length.
     horizontal_fov_deg: float = Field(90.0, gt=10, lt=150)
     jpeg_quality: int = Field(92, ge=50, le=100)
-    # Source pixels per output pixel above which the frame is first shrunk (INTER_AREA) so that
-    # the bilinear remap does not alias.
-    max_oversampling: float = Field(1.5, ge=1.0)
+    # Source pixels per output pixel that the bilinear remap is left with: the frame is first
+    # shrunk by the integer factor (INTER_AREA, its fast path) closest to ratio / this, so
+    # that the remap does not alias (1408 px Aria frames: by 2).
+    target_oversampling: float = Field(2.0, ge=1.0)
 
 
 @dataclass(frozen=True)
@@ -150,7 +151,7 @@ class Undistorter:
 def build_undistorter(
     source: calibration.CameraCalibration,
     target: calibration.CameraCalibration,
-    max_oversampling: float = 1.5,
+    target_oversampling: float = 2.0,
 ) -> Undistorter:
     """Map every target pixel's ray into the source image (projectaria's own projection).
 
@@ -175,10 +176,10 @@ def build_undistorter(
     src_w, src_h = (int(x) for x in source.get_image_size())
     source_focal = float(source.get_focal_lengths()[0])
     ratio = source_focal / float(fx)  # source pixels per output pixel near the centre
+    factor = max(1, round(ratio / target_oversampling))
     shrunk_size = None
-    if ratio > max_oversampling:
-        scale = ratio / max_oversampling
-        shrunk_size = (max(1, round(src_w / scale)), max(1, round(src_h / scale)))
+    if factor > 1:
+        shrunk_size = (src_w // factor, src_h // factor)
         sx, sy = shrunk_size[0] / src_w, shrunk_size[1] / src_h
         # Pixel centres sit at integer coordinates in projectaria and OpenCV alike.
         inside = map_xy[..., 0] >= 0
@@ -255,7 +256,7 @@ def write_decoded(
     arrays = frame_arrays(recording, camera)
     arrays.save(folder / ARRAYS_FILE)
     (folder / CAMERA_FILE).write_text(camera.to_json())
-    undistort = build_undistorter(recording.rgb_calibration, target, params.max_oversampling)
+    undistort = build_undistorter(recording.rgb_calibration, target, params.target_oversampling)
 
     n = len(arrays.timestamps_ns)
     with pq.ParquetWriter(folder / FRAMES_FILE, _FRAMES_SCHEMA) as writer:

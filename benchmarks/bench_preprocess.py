@@ -1,0 +1,133 @@
+"""Preprocessing cost per minute of recording, against bare frame decoding of the same recording.
+
+Times each stage's task body (load inputs, compute, write the artefact) on one recording, the
+bare decode of its frames (`Recording.iter_frames`, nothing else) as the baseline (DESIGN.md 8),
+then the whole flow through Prefect twice in a fresh data dir: cold, and unchanged (all cache
+hits). Default input: one synthetic Serve Bread episode, generated first (about 20 s of video).
+Run: `.venv/bin/python -m benchmarks.bench_preprocess [RECORDING_PATH]`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+
+
+def _timed(fn, *args):
+    start = time.perf_counter()
+    result = fn(*args)
+    return result, time.perf_counter() - start
+
+
+def _register(settings, path: Path, task: str) -> str:
+    from storage.registry import Registry
+    from storage.registry.models import Recording
+
+    recording_id = hashlib.sha256(str(path).encode()).hexdigest()
+    registry = Registry.from_settings(settings)
+    registry.save_recording(
+        Recording(
+            id=recording_id,
+            task=task,
+            status="accepted",
+            kind="frames",
+            device="bench",
+            frames=None,
+            duration_s=None,
+            error=None,
+            original_name=path.name,
+            raw_path=str(path),
+        )
+    )
+    registry.close()
+    return recording_id
+
+
+def main(argv: list[str] | None = None) -> None:
+    from prefect import flow
+
+    from flows.prefect_local import local_prefect
+    from flows.preprocess import PreprocessParams, preprocess
+    from schemas.task_specs import get_task_spec
+    from storage.settings import get_settings
+    from tasks import pipeline
+    from tasks.recordings import open_recording
+
+    argv = sys.argv[1:] if argv is None else argv
+    work = Path(tempfile.mkdtemp(prefix="bench_preprocess_"))
+    if argv:
+        path = Path(argv[0])
+    else:
+        from sim_eval.synth import generate_episode
+
+        path = generate_episode("serve_bread", 1, work / "upload")
+    recording = open_recording(path)
+    minutes = recording.metadata.duration_s / 60.0
+    print(
+        f"recording: {recording.metadata.num_frames} frames, {recording.metadata.duration_s:.1f} s,"
+        f" {recording.metadata.width}x{recording.metadata.height} ({recording.metadata.kind})"
+    )
+
+    _, bare_s = _timed(lambda: sum(1 for _ in recording.iter_frames()))
+    print(f"{'bare frame decode':<28}{bare_s:8.2f} s {bare_s / minutes:8.1f} s/min   1.00x")
+
+    os.environ["HUMANEGO_DATA_DIR"] = str(work / "direct")
+    params = PreprocessParams()
+    spec = get_task_spec("serve_bread")
+    rid = hashlib.sha256(str(path).encode()).hexdigest()
+    d, t_decode = _timed(pipeline.decode_task.fn, rid, str(path), params.decode)
+    p, t_phases = _timed(pipeline.phases_task.fn, d, params.phases)
+    r, t_retarget = _timed(pipeline.retarget_task.fn, d, params.retarget)
+    object_params = pipeline.ObjectStageParams(task_spec=spec, objects=params.objects)
+    o, t_objects = _timed(pipeline.objects_task.fn, d, p, object_params)
+    row_params = pipeline.RowStageParams(task_spec=spec, rows=params.rows)
+    rows, t_rows = _timed(pipeline.rows_task.fn, d, p, r, o, row_params)
+    stage_keys = {"decode": d, "phases": p, "retarget": r, "objects": o, "rows": rows}
+    _, t_dataset = _timed(
+        pipeline.dataset_task.fn,
+        "serve_bread",
+        {rid: rows},
+        {rid: d},
+        stage_keys,
+        params.model_dump(mode="json"),
+        params.dataset,
+    )
+    times = {
+        "decode (undistort, JPEG)": t_decode,
+        "phases": t_phases,
+        "retarget": t_retarget,
+        "objects (sweep, triangulate)": t_objects,
+        "rows (latch, tokens)": t_rows,
+        "dataset (Parquet, stats)": t_dataset,
+    }
+    for name, seconds in times.items():
+        print(f"{name:<28}{seconds:8.2f} s {seconds / minutes:8.1f} s/min {seconds / bare_s:6.2f}x")
+    total = sum(times.values())
+    print(f"{'all stages':<28}{total:8.2f} s {total / minutes:8.1f} s/min {total / bare_s:6.2f}x")
+
+    os.environ["HUMANEGO_DATA_DIR"] = str(work / "flow")
+    settings = get_settings()
+    _register(settings, path, "serve_bread")
+    with local_prefect(settings):
+        flow(name="warm-up")(lambda: None)()  # start the temporary Prefect server first
+        _, cold_s = _timed(preprocess, "serve_bread", None, None)
+        _, warm_s = _timed(preprocess, "serve_bread", None, None)
+    print(
+        f"{'flow, cold':<28}{cold_s:8.2f} s {cold_s / minutes:8.1f} s/min {cold_s / bare_s:6.2f}x"
+    )
+    print(
+        f"{'flow, unchanged rerun':<28}{warm_s:8.2f} s {warm_s / minutes:8.1f} s/min"
+        f" {warm_s / bare_s:6.2f}x   ({100 * warm_s / cold_s:.1f}% of cold)"
+    )
+    print(f"whole / bare decode: {total / bare_s:.2f}x (stages), {cold_s / bare_s:.2f}x (flow)")
+
+
+if __name__ == "__main__":
+    main()
