@@ -138,3 +138,51 @@ def test_database_url_setting_selects_postgresql(
     with registry.transaction() as session:
         assert list(session.scalars(select(Recording))) == []
     registry.close()
+
+
+_OPENER = """
+import sys, time
+from pathlib import Path
+from storage.registry import Registry
+Path(sys.argv[2]).touch()
+while not Path(sys.argv[3]).exists():
+    time.sleep(0.002)
+print(Registry(sys.argv[1]).revision())
+"""
+
+
+@pytest.mark.parametrize(
+    "backend", ["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)]
+)
+def test_processes_opening_a_fresh_database_at_once_all_migrate_it(
+    backend: str, request: pytest.FixtureRequest, tmp_path: Path
+) -> None:
+    import subprocess
+    import sys
+    import time
+
+    url = (
+        f"sqlite:///{tmp_path / 'fresh.db'}"
+        if backend == "sqlite"
+        else request.getfixturevalue("postgres_url")
+    )
+    repo = Path(__file__).resolve().parents[1]
+    go = tmp_path / "go"
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", _OPENER, url, str(tmp_path / f"ready{i}"), str(go)],
+            cwd=repo,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(3)
+    ]
+    deadline = time.monotonic() + 60
+    while not all((tmp_path / f"ready{i}").exists() for i in range(3)):
+        assert time.monotonic() < deadline and all(p.poll() is None for p in procs)
+        time.sleep(0.01)
+    go.touch()
+    outputs = [p.communicate(timeout=60) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0, 0], [err[-1500:] for _, err in outputs]
+    assert {out.strip() for out, _ in outputs} == {_head()}
