@@ -30,9 +30,9 @@ ROOM_HALF_SIZE = 2.5  # walls around the table, so that no view shows empty spac
 # SERVE_BREAD: hue away from the croissant's golden brown (OpenCV H 8-25) or saturation below
 # 120, and either saturated or darker than V 170 so that nothing reads as the white plate.
 TABLE_COLOURS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
-    "slate": ((0.22, 0.30, 0.38), (0.36, 0.44, 0.52)),
-    "green": ((0.16, 0.32, 0.24), (0.28, 0.46, 0.36)),
-    "grey": ((0.30, 0.30, 0.32), (0.46, 0.46, 0.49)),
+    "slate": ((0.16, 0.23, 0.31), (0.40, 0.50, 0.60)),
+    "green": ((0.12, 0.26, 0.18), (0.30, 0.52, 0.40)),
+    "grey": ((0.22, 0.22, 0.24), (0.48, 0.48, 0.51)),
 }
 FLOOR_RGB = (0.34, 0.33, 0.35)
 WALL_RGB = (0.50, 0.53, 0.47)  # muted sage, V below the plate's 170
@@ -177,10 +177,20 @@ def _value_noise(rng: np.random.Generator, size: int, octaves: tuple[int, ...]) 
 
 @cache
 def _table_texture(name: str, seed: int, size: int = 512) -> bytes:
-    """Cloth-like mottling with fine speckle: features for point tracking, one hue."""
+    """Cloth-like mottling with centimetre-scale blotches and flecks: corners for point tracking
+    at the head camera's ~3 mm per pixel, in one hue."""
     rng = np.random.default_rng(seed)
     dark, light = (np.array(c, np.float32) for c in TABLE_COLOURS[name])
-    mix = 0.7 * _value_noise(rng, size, (8, 32, 128)) + 0.3 * rng.random((size, size))
+    mix = 0.35 * _value_noise(rng, size, (6,)) + 0.65 * _value_noise(rng, size, (40, 90))
+    mix = np.clip((mix - 0.5) * 1.6 + 0.5, 0.0, 1.0)
+    yy, xx = np.mgrid[0:size, 0:size]
+    for _ in range(260):  # flecks of 0.5-1.3 cm (a texel is about 1.3 mm on the table)
+        cx, cy, r = rng.integers(0, size), rng.integers(0, size), rng.uniform(2.0, 5.0)
+        disc = (
+            np.minimum(abs(xx - cx), size - abs(xx - cx)) ** 2
+            + np.minimum(abs(yy - cy), size - abs(yy - cy)) ** 2
+        ) < r * r
+        mix[disc] = rng.choice([0.0, 1.0])
     img = dark[None, None] + (light - dark)[None, None] * mix[..., None]
     return (np.clip(img, 0, 1) * 255).astype(np.uint8).tobytes()
 
@@ -293,7 +303,7 @@ def build_scene_spec(layout: SceneLayout, offscreen_size: int = 1024) -> mujoco.
     spec.visual.headlight.specular = [0.0, 0.0, 0.0]
     spec.visual.map.znear = 0.005
     # Coarse primitive tessellation: capsules and ellipsoids dominate the software renderer.
-    spec.visual.quality.numslices = 16
+    spec.visual.quality.numslices = 24
     spec.visual.quality.numstacks = 8
 
     seed = layout.texture_seed

@@ -20,6 +20,7 @@ from sim_eval.demonstration import DemoParams, HandParams, TimelineParams, scrip
 from sim_eval.ground_truth import read_ground_truth, render_ground_truth
 from sim_eval.scenes import SceneCondition, sample_layout
 from sim_eval.synth import generate_uploads
+from tasks.ingest import is_complete, uploads_in
 from tasks.recordings import open_recording
 from tasks.recordings.validate import validate_recording
 from tests.fixtures.synthetic import FAST_PARAMS
@@ -72,6 +73,10 @@ def test_ingest_validation_accepts_the_upload(synthetic_upload: Path) -> None:
     assert summary.tracked_hand_fraction["right"] > 0.7
     assert summary.tracked_hand_fraction["left"] == 0.0
     assert (synthetic_upload.parent / f"{synthetic_upload.name}.done").exists()
+    # Ingest discovery sees one complete frames upload in <inbox>/serve_bread/.
+    (upload,) = uploads_in(synthetic_upload.parent, "serve_bread")
+    assert (upload.name, upload.kind) == (synthetic_upload.name, "frames")
+    assert is_complete(upload, quiet_s=1e9)
 
 
 def test_ground_truth_projects_onto_rendered_hand_and_objects(synthetic_upload: Path) -> None:
