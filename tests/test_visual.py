@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from schemas.errors import StageError
+from schemas.errors import NotFoundError, StageError
 from schemas.geometry import make_T
 from tasks.decode import decode_jpeg, encode_jpeg
 from tasks.perception.inpaint import (
@@ -22,6 +22,7 @@ from tasks.perception.inpaint import (
     PlateInpainter,
     horizontal_plane,
     make_inpainter,
+    plane_homography,
 )
 from tasks.render import jaw_centres_px, project_points
 from tasks.visual import (
@@ -146,6 +147,36 @@ def test_plate_inpainting_restores_a_sharp_table_seen_from_another_viewpoint(tab
     assert plate_mae <= 20
     assert plate_mae < 0.5 * _masked_mae(opencv, table_views["background"], mask)
     np.testing.assert_array_equal(out[~mask], with_arm[~mask])
+
+
+def test_memory_of_earlier_frames_leaves_no_ghost_of_a_moved_object(table_views):
+    view, background = table_views["view"], table_views["background"]
+    covering = hand_landmarks_cam(default_hand_pose(0.0), 0.3)
+    mask = hand_arm_mask(hands(covering), UP_CAM, K_POLICY, HEIGHT, WIDTH, PARAMS)
+    rows, cols = np.nonzero(mask[: HEIGHT * 3 // 4])  # a spot under the hand, on the table
+    u, v = float(np.median(cols)), float(np.median(rows))
+    # At sweep time an object stood there (a red disc in the plate); it has been moved since.
+    H = plane_homography(view, table_views["plate_view"], TABLE)
+    x, y, w = H @ [u, v, 1.0]
+    plate_image = table_views["plate_image"].copy()
+    cv2.circle(plate_image, (round(x / w), round(y / w)), 10, (230, 20, 20), -1)
+    plate = BackgroundPlate(plate_image, np.ones((HEIGHT, WIDTH), bool), table_views["plate_view"])
+    spot = np.zeros_like(mask)
+    cv2.circle(spot, (round(u), round(v)), 5, 1, -1)
+    spot = spot.astype(bool) & mask
+
+    elsewhere = hand_landmarks_cam(default_hand_pose(-0.15), 0.3)
+    earlier, _ = draw_arm(background, hands(elsewhere), K_POLICY)
+    now, _ = draw_arm(background, hands(covering), K_POLICY)
+    earlier_mask = hand_arm_mask(hands(elsewhere), UP_CAM, K_POLICY, HEIGHT, WIDTH, PARAMS)
+    assert not (earlier_mask & spot).any()
+
+    inpainter = PlateInpainter([plate], TABLE, InpaintParams())
+    inpainter.inpaint(earlier, earlier_mask, view)
+    remembered = inpainter.inpaint(now, mask, view)
+    from_plate_only = PlateInpainter([plate], TABLE, InpaintParams()).inpaint(now, mask, view)
+    assert _masked_mae(remembered, background, spot) <= 20
+    assert _masked_mae(from_plate_only, background, spot) > 60  # the ghost
 
 
 def test_plate_inpainting_without_plates_falls_back_to_opencv(table_views):
@@ -310,7 +341,7 @@ def synthetic_policy_frames(synthetic_upload):
     decode = DecodeParams()
     target = policy_calibration(recording.rgb_calibration, decode)
     camera = pinhole_camera(target)
-    undistort = build_undistorter(recording.rgb_calibration, target, decode.max_oversampling)
+    undistort = build_undistorter(recording.rgb_calibration, target)
     arrays = frame_arrays(recording, camera)
     truth = read_ground_truth(synthetic_upload)
     phase = truth.array("phase")
@@ -404,3 +435,38 @@ def test_synthetic_gripper_jaw_midpoint_on_projected_ee_in_every_frame(synthetic
             jaws = jaw_centres_px(T_cam_ee[n, hand], result.grasp[n, hand], K, PARAMS.render)
             worst = max(worst, float(np.linalg.norm(jaws.mean(axis=0) - ee_uv)))
     assert 0 < worst <= 3.0
+
+
+@pytest.mark.slow
+def test_dataset_episode_preview_runs_the_visual_stage_on_the_artefacts(
+    prefect_harness, data_settings, synthetic_upload, tmp_path
+):
+    from flows.cli_visual import preview_dataset_episode
+    from flows.preprocess import preprocess
+    from storage.registry import Registry
+    from storage.registry.models import Recording
+
+    registry = Registry.from_settings(data_settings)
+    registry.save_recording(
+        Recording(
+            id="synthetic-0",
+            task="serve_bread",
+            status="accepted",
+            kind="frames",
+            device="test",
+            frames=None,
+            duration_s=None,
+            error=None,
+            original_name=synthetic_upload.name,
+            raw_path=str(synthetic_upload),
+        )
+    )
+    registry.close()
+    summary = preprocess(task="serve_bread")
+    mp4, rrd = preview_dataset_episode(summary.dataset_id, 0, tmp_path)
+    with av.open(str(mp4)) as container:
+        count = sum(1 for _ in container.decode(video=0))
+    assert count == summary.frames  # the synthetic upload has one episode
+    assert rrd.stat().st_size > 10_000
+    with pytest.raises(NotFoundError, match="no episode 5"):
+        preview_dataset_episode(summary.dataset_id, 5, tmp_path)

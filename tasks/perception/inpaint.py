@@ -3,11 +3,12 @@
 The paper uses LaMa; the defaults here run on CPU with OpenCV and NumPy:
 - `OpenCVInpainter`: Telea inpainting, computed at a reduced scale inside large holes so that
   a whole-arm mask stays within the per-frame budget (DESIGN.md 8).
-- `PlateInpainter`: the camera saw the table without the hand during the scene sweep, so a
-  hand-free reference frame (a "background plate") is warped into the current view with the
-  homography of the table plane; pixels no plate can fill fall back to OpenCV. Points off the
-  plane (objects) are misplaced by parallax, and an object that has moved since the plate was
-  taken leaves a ghost; exclude such pixels through `BackgroundPlate.valid`.
+- `PlateInpainter`: the camera saw the table without the hand, during the scene sweep and in
+  earlier frames, so hand-free reference frames ("background plates") are warped into the
+  current view with the homography of the table plane; pixels none can fill fall back to
+  OpenCV. A background memory of earlier frames comes first, so an object moved since the
+  sweep leaves no ghost. Points off the plane (objects) are misplaced by parallax as far as
+  the camera has moved, which is little while manipulating (the head stands still).
 A LaMa backend (ONNX, weights from a configured local path) fits the same `Inpainter`
 protocol and ignores the camera view.
 """
@@ -56,6 +57,9 @@ class InpaintParams(BaseModel):
     coarse_above_px: int = Field(3, ge=1)
     max_plates: int = Field(3, ge=1)  # plates tried per frame, nearest viewpoint first
     plate_near_m: float = Field(0.05, gt=0)
+    # The memory restarts past this camera motion (metres + radians): the head stands still
+    # while manipulating (paper E.2), and the plane homography is exact only on the table.
+    memory_reset: float = Field(0.15, gt=0)
 
 
 class OpenCVInpainter:
@@ -124,8 +128,34 @@ def horizontal_plane(points_world: np.ndarray, percentile: float = 5.0) -> Plane
     return Plane(np.array([0.0, 0.0, 1.0]), float(np.percentile(z, percentile)))
 
 
+def plane_homography(source: CameraView, target: CameraView, plane: Plane) -> np.ndarray:
+    """(3, 3) H mapping source pixels to target pixels for points on `plane` (x_t ~ H x_s)."""
+    T_target_source = invert_T(target.T_world_cam) @ source.T_world_cam
+    n_source = source.T_world_cam[:3, :3].T @ plane.normal_world
+    d_source = plane.offset_m - plane.normal_world @ source.T_world_cam[:3, 3]
+    R, t = T_target_source[:3, :3], T_target_source[:3, 3]
+    return target.K @ (R + np.outer(t, n_source) / d_source) @ np.linalg.inv(source.K)
+
+
+def _view_distance(a: CameraView, b: CameraView) -> float:
+    """Metres between camera centres plus radians between orientations."""
+    T_a, T_b = a.T_world_cam, b.T_world_cam
+    return float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]) + rotation_angle(T_a[:3, :3], T_b[:3, :3]))
+
+
+def _shrink(valid: np.ndarray) -> np.ndarray:
+    """Drop the rim of a valid region: bilinear samples there would blend in masked colours."""
+    return cv2.erode(valid.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+
+
 class PlateInpainter:
-    """Fill the mask from background plates warped by the table-plane homography."""
+    """Fill the mask from what the camera saw of the table without the hand.
+
+    Sources, in order: a background memory (every earlier frame's unmasked pixels, newest
+    first, so an object that has since moved leaves no ghost), then the nearest sweep plates,
+    both warped by the table-plane homography; OpenCV fills what none of them saw. Frames must
+    come in time order; the memory restarts when the camera moves more than `memory_reset`.
+    """
 
     def __init__(
         self,
@@ -134,24 +164,19 @@ class PlateInpainter:
         params: InpaintParams,
         fallback: Inpainter | None = None,
     ) -> None:
-        self.plates = list(plates)
+        self.plates = [BackgroundPlate(p.image, _shrink(p.valid), p.view) for p in plates]
         self.plane = plane
         self.max_plates = params.max_plates
         self.near_m = params.plate_near_m
+        self.memory_reset = params.memory_reset
         self.fallback = fallback or OpenCVInpainter(params)
+        self.memory: BackgroundPlate | None = None
         if not self.plates:
-            log.warning("no background plates: every pixel falls back to OpenCV inpainting")
+            log.warning("no background plates: pixels the memory lacks fall back to OpenCV")
 
-    def _nearest_plates(self, view: CameraView) -> list[BackgroundPlate]:
-        """Plates ordered by viewpoint distance: metres apart plus radians between axes."""
-
-        def score(plate: BackgroundPlate) -> float:
-            T_a, T_b = plate.view.T_world_cam, view.T_world_cam
-            return float(
-                np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]) + rotation_angle(T_a[:3, :3], T_b[:3, :3])
-            )
-
-        return sorted(self.plates, key=score)[: self.max_plates]
+    def _sources(self, view: CameraView) -> list[BackgroundPlate]:
+        plates = sorted(self.plates, key=lambda plate: _view_distance(plate.view, view))
+        return ([self.memory] if self.memory else []) + plates[: self.max_plates]
 
     def _sample(self, plate: BackgroundPlate, view: CameraView, uv: np.ndarray):
         """Colours (M, 3) and a validity flag (M,) of the plate at the plane points seen by
@@ -159,7 +184,8 @@ class PlateInpainter:
         T_cam_world = invert_T(view.T_world_cam)
         n_cam = T_cam_world[:3, :3] @ self.plane.normal_world
         d_cam = self.plane.offset_m - self.plane.normal_world @ view.T_world_cam[:3, 3]
-        rays = np.linalg.solve(view.K, np.column_stack([uv, np.ones(len(uv))]).T).T
+        K_inv = np.linalg.inv(view.K)
+        rays = uv @ K_inv[:, :2].T + K_inv[:, 2]  # (M, 3), z = 1 for a pinhole
         denom = rays @ n_cam
         with np.errstate(divide="ignore", invalid="ignore"):
             depth = d_cam / denom
@@ -178,11 +204,26 @@ class PlateInpainter:
         )
         return colours[0], ok & (valid[0] > 0)
 
+    def _remember(self, image: np.ndarray, mask: np.ndarray, view: CameraView) -> None:
+        """Write this frame's unmasked pixels into the memory, kept in one fixed view so that
+        no pixel is resampled more than twice however long it stays hidden."""
+        seen = _shrink(~mask)
+        memory = self.memory
+        if memory is None or _view_distance(memory.view, view) > self.memory_reset:
+            self.memory = BackgroundPlate(image.copy(), seen, view)
+            return
+        H = plane_homography(view, memory.view, self.plane)
+        size = (image.shape[1], image.shape[0])
+        warped = cv2.warpPerspective(image, H, size, flags=cv2.INTER_LINEAR)
+        fresh = cv2.warpPerspective(seen.astype(np.uint8), H, size, flags=cv2.INTER_NEAREST) > 0
+        np.copyto(memory.image, warped, where=fresh[..., None])
+        np.logical_or(memory.valid, fresh, out=memory.valid)
+
     def inpaint(self, image: np.ndarray, mask: np.ndarray, view: CameraView) -> np.ndarray:
         out = image.copy()
         rows, cols = np.nonzero(mask)
         todo = np.ones(len(rows), dtype=bool)
-        for plate in self._nearest_plates(view):
+        for plate in self._sources(view):
             if not todo.any():
                 break
             uv = np.column_stack([cols[todo], rows[todo]]).astype(np.float64)
@@ -194,6 +235,7 @@ class PlateInpainter:
             holes = np.zeros(mask.shape, dtype=bool)
             holes[rows[todo], cols[todo]] = True
             out = self.fallback.inpaint(out, holes, view)
+        self._remember(image, mask, view)
         return out
 
 
