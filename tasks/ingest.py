@@ -125,14 +125,17 @@ def uploads_in(folder: Path, task: str, home: Path | None = None) -> list[Upload
 
 def discover_uploads(inbox: Path, staging_root: Path) -> list[Upload]:
     """Uploads in `inbox/<task>/`, plus those a killed run left in `ingesting/<task>/`."""
+
+    def folders(root: Path) -> list[Path]:
+        return sorted(p for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
+
     uploads: dict[tuple[str, str, str], Upload] = {}
-    task_dirs = sorted(p for p in inbox.iterdir() if p.is_dir()) if inbox.is_dir() else []
-    for task_dir in task_dirs:
+    for task_dir in folders(inbox):
         for upload in uploads_in(task_dir, task_dir.name):
             uploads[(upload.task, upload.kind, upload.name)] = upload
-        staged = staging_root / task_dir.name
-        for stage in sorted(p for p in staged.glob("*") if p.is_dir()) if staged.is_dir() else []:
-            for upload in uploads_in(stage, task_dir.name, home=task_dir):
+    for staged in folders(staging_root):
+        for stage in folders(staged):
+            for upload in uploads_in(stage, staged.name, home=inbox / staged.name):
                 uploads.setdefault((upload.task, upload.kind, upload.name), upload)
     return list(uploads.values())
 
