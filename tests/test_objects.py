@@ -3,6 +3,8 @@ object poses from a rendered multi-view sweep."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -10,6 +12,9 @@ from hypothesis import strategies as st
 
 from schemas.errors import StageError
 from schemas.task_specs import SERVE_BREAD, AppearanceHint, ObjectSpec, TaskSpec
+from sim_eval.ground_truth import read_ground_truth
+from sim_eval.synth import SynthParams
+from tasks.decode import DecodeParams, write_decoded
 from tasks.objects import (
     ObjectParams,
     SweepParams,
@@ -22,6 +27,7 @@ from tasks.objects import (
     select_sweep_frames,
     triangulate_dlt,
 )
+from tasks.recordings import open_recording
 from tests.fixtures.objects import SweepScene, look_at
 
 K = np.array([[300.0, 0.0, 319.5], [0.0, 300.0, 239.5], [0.0, 0.0, 1.0]])
@@ -235,3 +241,53 @@ def test_localize_objects_checks_frames_against_poses(sweep_scene: SweepScene) -
             SERVE_BREAD,
             ObjectParams(),
         )
+
+
+def localize_synthetic(upload: Path, folder: Path) -> dict[str, tuple[float, float | None]]:
+    """Decode a synthetic upload, localize its objects from the sweep before the true first
+    manipulation frame, and return each object's (position error m, long-axis error deg)."""
+    decoded = write_decoded(open_recording(upload), DecodeParams(), folder)
+    truth = read_ground_truth(upload)
+    first_manipulation = int(np.flatnonzero(truth.array("phase") == "manipulation")[0])
+    params = ObjectParams()
+    arrays = decoded.arrays
+    idx = select_sweep_frames(
+        arrays.timestamps_ns, arrays.T_world_camera, first_manipulation, params.sweep
+    )
+    window = list(decoded.iter_images(int(idx.min()), int(idx.max()) + 1))
+    images = (window[i - idx.min()] for i in idx)
+    estimates = localize_objects(
+        images, decoded.camera.K, arrays.T_world_camera[idx], SERVE_BREAD, params
+    )
+    errors = {}
+    for estimate in estimates:
+        T_true = truth.array(f"{estimate.name}_T_world")[idx[0]]
+        position_m = float(np.linalg.norm(estimate.T_world_obj[:3, 3] - T_true[:3, 3]))
+        elongated = SERVE_BREAD.object(estimate.name).elongated
+        axis_deg = long_axis_error_deg(estimate.T_world_obj, T_true[:3, 0]) if elongated else None
+        errors[estimate.name] = (position_m, axis_deg)
+    return errors
+
+
+def _made(folder: Path) -> Path:
+    folder.mkdir()
+    return folder
+
+
+@pytest.mark.slow
+def test_objects_on_synthetic_recordings_within_the_issue_bounds(
+    synthetic_uploads, tmp_path: Path
+) -> None:
+    """Issue acceptance: median position error <= 2 cm, elongated long axis <= 15° (median).
+
+    At the default rendering: the fixture's FAST_PARAMS images are too soft for LK on the
+    croissant, a blob of about 20 x 8 px in the 240 x 320 decode (its axis is then unreliable).
+    """
+    results = [
+        localize_synthetic(upload, _made(tmp_path / upload.name))
+        for upload in synthetic_uploads(3, seed=0, params=SynthParams())
+    ]
+    positions = [err[0] for r in results for err in r.values()]
+    axes = [r["croissant"][1] for r in results]
+    assert np.median(positions) <= 0.02
+    assert np.median(axes) <= 15.0
