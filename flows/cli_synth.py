@@ -7,6 +7,7 @@ from pathlib import Path
 import typer
 
 from flows.cli_app import command
+from schemas.errors import HumanEgoError
 
 
 @command("synth")
@@ -42,10 +43,21 @@ def synth_command(
 
 @command("preview")
 def preview_command(
-    path: Path = typer.Argument(..., help="a recording (frames folder or Aria upload)"),
+    path: Path | None = typer.Argument(None, help="a recording (frames folder or Aria upload)"),
     out: Path | None = typer.Option(None, "--out", help="output folder (default: beside PATH)"),
+    dataset: str | None = typer.Option(None, "--dataset", help="a dataset id, instead of PATH"),
+    episode: int = typer.Option(0, "--episode", min=0, help="the dataset's episode index"),
 ) -> None:
-    """Write a contact sheet (PNG) and a Rerun recording (.rrd) of one recording."""
+    """Write a contact sheet (PNG) and a Rerun recording (.rrd) of one recording; with
+    --dataset, a raw | mask | inpainted | rendered MP4 and an .rrd of one episode."""
+    if (path is None) == (dataset is None):
+        raise HumanEgoError("preview: give exactly one of PATH or --dataset ID")
+    if dataset is not None:
+        from flows.cli_visual import preview_dataset_episode
+
+        for written in preview_dataset_episode(dataset, episode, out):
+            typer.echo(str(written))
+        return
     from sim_eval.preview import write_preview
 
     for written in write_preview(path, out or path.parent):
