@@ -11,6 +11,7 @@ from scipy.spatial.transform import Rotation
 from schemas.constants import INDEX_MCP, INDEX_TIP, THUMB_MCP, THUMB_TIP, WRIST
 from schemas.errors import StageError
 from schemas.geometry import make_T, rotation_angle, transform_points
+from tasks.phases import runs
 from tasks.retarget import (
     RetargetParams,
     grasp_from_landmarks,
@@ -173,3 +174,20 @@ def test_retarget_meets_accuracy_bounds_on_the_synthetic_upload(synthetic_frames
     assert np.median(rot) <= 5.0
     assert np.mean(result.grasp_closed[v, 1] == (closed_true < params.closed_below)) >= 0.97
     assert result.grasp_closed[v & truth.array("right_grasp"), 1].all()  # closed while pinching
+
+
+def test_grasp_at_the_threshold_does_not_flicker():
+    rng = np.random.default_rng(10)
+    lm = clean_hands(300, 10).landmarks_world.copy()
+    p = RetargetParams()
+    d = p.d_min_m + p.closed_below * (p.d_max_m - p.d_min_m) + rng.normal(scale=0.004, size=300)
+    mid = 0.5 * (lm[:, 0, THUMB_TIP] + lm[:, 0, INDEX_TIP])
+    jaw = lm[:, 0, INDEX_MCP] - lm[:, 0, THUMB_MCP]
+    jaw /= np.linalg.norm(jaw, axis=-1, keepdims=True)
+    lm[:, 0, THUMB_TIP] = mid - 0.5 * d[:, None] * jaw
+    lm[:, 0, INDEX_TIP] = mid + 0.5 * d[:, None] * jaw
+    r = retarget_hands(lm, np.ones((300, 2)), np.ones((300, 2), dtype=bool), p)
+    interior = runs(r.grasp_closed[:, 0])[1:-1] + runs(~r.grasp_closed[:, 0])[1:-1]
+    assert all(b - a + 1 >= p.min_grasp_run_frames for a, b in interior)
+    raw = grasp_from_landmarks(lm[:, 0], p.d_min_m, p.d_max_m) < p.closed_below
+    assert len(runs(raw)) > 3 * len(runs(r.grasp_closed[:, 0]))  # the raw signal does flicker
