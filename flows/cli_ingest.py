@@ -7,6 +7,7 @@ from pathlib import Path
 import typer
 
 from flows.cli_app import command, print_rows
+from schemas.errors import HumanEgoError
 from storage.registry import Registry
 from storage.settings import get_settings
 
@@ -21,6 +22,8 @@ def ingest_command(
     from flows.ingest import ingest
     from flows.prefect_local import local_prefect
 
+    if inbox is not None and not inbox.is_dir():
+        raise HumanEgoError(f"--inbox {inbox}: an existing folder of <task>/ upload folders")
     settings = get_settings()
     with local_prefect(settings):
         summary = ingest(str(inbox) if inbox is not None else None)

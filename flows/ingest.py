@@ -46,6 +46,7 @@ def ingest(inbox: str | None = None) -> IngestSummary:
     registry = Registry.from_settings(settings)
     if recovered := reconcile(settings, registry):
         logger.warning("registered %d upload(s) that an interrupted ingest had stored", recovered)
+    settings.inbox_dir.mkdir(parents=True, exist_ok=True)  # where users drop their uploads
     uploads = discover_uploads(settings.inbox_dir, settings.path(STAGING))
     ready = [u for u in uploads if is_complete(u, settings.upload_quiet_s)]
     futures = ingest_upload_task.map(

@@ -579,3 +579,12 @@ def test_two_humanego_ingest_commands_at_once_register_each_upload_once(
     assert len(registry.recordings(status="accepted")) == 3
     assert list(task_inbox.iterdir()) == []
     registry.close()
+
+
+def test_cli_refuses_an_inbox_that_does_not_exist(data_settings: Settings, tmp_path: Path) -> None:
+    result = CliRunner().invoke(app, ["ingest", "--inbox", str(tmp_path / "typo")])
+    assert result.exit_code == 1
+    assert (
+        result.stderr.strip()
+        == f"error: --inbox {tmp_path / 'typo'}: an existing folder of <task>/ upload folders"
+    )
