@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import hashlib
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,6 +21,7 @@ from schemas.task_specs import SERVE_BREAD
 from storage.datasets import open_dataset, registered_datasets
 from storage.registry import Registry
 from storage.registry.models import Recording
+from tasks import pipeline
 from tasks.dataset import (
     RowParams,
     SplitParams,
@@ -291,19 +291,26 @@ def test_flow_needs_exactly_one_of_task_and_recording(prefect_harness, data_sett
         preprocess(task="serve_bread", recording_id="abc")
 
 
-@pytest.fixture(scope="session")
-def synthetic_serve_bread(tmp_path_factory) -> Path:
-    """One Serve Bread demonstration (about 21 s at 30 fps) from the synthetic generator."""
-    from sim_eval.synth import generate_episode
+def test_a_killed_run_resumes_from_the_finished_artefacts(
+    prefect_harness, data_settings, frames_upload, monkeypatch
+):
+    recording_id = _register(data_settings, frames_upload)
+    # A run killed after decode: its artefact is complete, no Prefect record was written.
+    pipeline.decode_task.fn(recording_id, str(frames_upload), DecodeParams())
 
-    return generate_episode("serve_bread", 1, tmp_path_factory.mktemp("synth") / "ep0")
+    def decode_again(*args, **kwargs):
+        raise AssertionError("decode ran again")
+
+    monkeypatch.setattr(pipeline, "write_decoded", decode_again)
+    summary = preprocess(task="serve_bread")
+    assert summary.failures[recording_id].startswith("phases:")  # got past decode
 
 
 @pytest.mark.slow
 def test_flow_second_run_is_all_cache_hits_and_a_retarget_change_reruns_only_later_stages(
-    prefect_harness, data_settings, synthetic_serve_bread, frames_upload
+    prefect_harness, data_settings, synthetic_upload, frames_upload
 ):
-    good = _register(data_settings, synthetic_serve_bread)
+    good = _register(data_settings, synthetic_upload)
     bad = _register(data_settings, frames_upload)
 
     start = time.perf_counter()
