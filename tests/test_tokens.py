@@ -215,6 +215,9 @@ def test_keypoints_project_into_the_current_frame_camera():
     np.testing.assert_allclose(uv[0, :4], [0.5, 0.5, (160 + 20) / 320, (120 - 10) / 240], atol=1e-6)
     np.testing.assert_allclose(uv[1, :2], [(160 - 20) / 320, 0.5], atol=1e-6)  # moved camera
     assert not uv[:, 4:].any()
+    outside = np.array([[[2.0, 0, 1.0], [0, 0, 1.0], [0, 0, 1.0]]])  # u = 560 px > 320
+    _, mask = project_keypoints_2d(outside, np.ones((1, 3), bool), K, 320, 240, np.eye(4)[None])
+    assert mask.tolist() == [[False, True, True]]
 
 
 def test_reference_frame_is_the_camera_at_the_episode_start():
