@@ -154,7 +154,7 @@ def _validate(timestamps_ns: np.ndarray, T_world_device: np.ndarray, hands: np.n
     n = len(timestamps_ns)
     if n < 2:
         raise StageError(f"phases: need at least 2 frames, got {n}")
-    if T_world_device.shape != (n, 4, 4) or hands.shape[0] != n or hands.shape[-1] != 3:
+    if T_world_device.shape != (n, 4, 4) or hands.ndim != 3 or hands.shape[::2] != (n, 3):
         raise StageError(
             f"phases: shapes disagree: timestamps ({n},), T_world_device {T_world_device.shape},"
             f" hand_positions_world {hands.shape}; expected (N,), (N,4,4), (N,H,3)"

@@ -23,7 +23,8 @@ Order of operations per hand (appendix E.3, with our reading where it is silent)
    an incoming axis pointing against the running axis is flipped first (sign consistency).
    By default forward then backward (zero phase, no lag); `ema_zero_phase=False` is the
    paper's causal EMA.
-7. Position = fingertip midpoint (eq. ee_position); grasp g (eq. grasp), median filter,
+7. From the smoothed tips: position = fingertip midpoint (eq. ee_position), g (eq. grasp);
+   then the median filter on g,
    binarisation at `closed_below`, flicker suppression of closed/open runs shorter than
    `min_grasp_run_frames`.
 Frames outside kept segments have `valid` False, NaN poses and grasp, and `grasp_closed` False.
