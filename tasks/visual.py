@@ -86,9 +86,9 @@ def _clip_to_near(a: np.ndarray, b: np.ndarray, near_m: float):
     """Cut (S, 3) segments a->b at the plane z = near_m; returns clipped ends and a keep flag."""
     za, zb = a[:, 2], b[:, 2]
     keep = np.isfinite(a).all(axis=1) & np.isfinite(b).all(axis=1) & ((za > near_m) | (zb > near_m))
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore"):  # parallel or NaN: not kept or not cut
         t = ((near_m - za) / (zb - za))[:, None]
-    cut = a + t * (b - a)  # where the segment crosses z = near_m
+        cut = a + t * (b - a)  # where the segment crosses z = near_m
     a = np.where((za <= near_m)[:, None], cut, a)
     b = np.where((zb <= near_m)[:, None], cut, b)
     return a, b, keep
@@ -194,6 +194,29 @@ def up_in_camera(T_world_cam: np.ndarray) -> np.ndarray:
     return T_world_cam[:3, :3].T @ np.array([0.0, 0.0, 1.0])
 
 
+def capsule_mask(
+    starts_cam: np.ndarray,
+    ends_cam: np.ndarray,
+    radius_m: float | np.ndarray,
+    K: np.ndarray,
+    height: int,
+    width: int,
+    params: VisualParams,
+) -> np.ndarray:
+    """(H, W) bool mask of any arm given as (S, 3) camera-frame links (a robot's from forward
+    kinematics), with per-link radii, dilated like the hand mask: the robot side of 3.2."""
+    mask = np.zeros((height, width), dtype=np.uint8)
+    draw_capsules(mask, starts_cam, ends_cam, radius_m, radius_m, K, params.near_m)
+    return _dilated(mask, params.dilation_px)
+
+
+def _dilated(mask: np.ndarray, dilation_px: int) -> np.ndarray:
+    if dilation_px:
+        size = 2 * dilation_px + 1
+        mask = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size)))
+    return mask.astype(bool)
+
+
 def hand_arm_mask(
     landmarks_cam: np.ndarray,
     up_cam: np.ndarray,
@@ -239,10 +262,7 @@ def hand_arm_mask(
             K,
             params.near_m,
         )
-    if params.dilation_px:
-        size = 2 * params.dilation_px + 1
-        mask = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size)))
-    return mask.astype(bool)
+    return _dilated(mask, params.dilation_px)
 
 
 def make_policy_image(

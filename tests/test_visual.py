@@ -28,6 +28,7 @@ from tasks.render import jaw_centres_px, project_points
 from tasks.visual import (
     VisualParams,
     background_plates,
+    capsule_mask,
     hand_arm_mask,
     landmarks_in_camera,
     make_policy_image,
@@ -107,6 +108,19 @@ def test_hand_reaching_behind_the_camera_is_clipped_not_mirrored():
     assert (landmarks[:, 2] <= 0.03).any() and (landmarks[:, 2] > 0.1).any()
     mask = hand_arm_mask(hands(landmarks), UP_CAM, K_POLICY, HEIGHT, WIDTH, PARAMS)
     assert mask.any() and mask[HEIGHT // 2 :].mean() > mask[: HEIGHT // 3].mean()
+
+
+def test_robot_links_mask_like_the_hand_and_drop_what_is_behind_the_camera():
+    # A link 2 cm in radius from the image centre to 10 cm right, at 0.5 m; a second link
+    # entirely behind the camera.
+    starts = np.array([[0.0, 0.0, 0.5], [0.0, 0.0, -0.5]])
+    ends = np.array([[0.1, 0.0, 0.5], [0.1, 0.0, -0.4]])
+    mask = capsule_mask(starts, ends, 0.02, K_POLICY, HEIGHT, WIDTH, PARAMS)
+    radius_px = K_POLICY[0, 0] * 0.02 / 0.5 + PARAMS.dilation_px
+    rows, cols = np.nonzero(mask)
+    assert abs((rows.max() - rows.min() + 1) - 2 * radius_px) <= 2
+    assert abs(cols.max() - (159.5 + K_POLICY[0, 0] * 0.1 / 0.5 + radius_px)) <= 2
+    assert abs(cols.min() - (159.5 - radius_px)) <= 2
 
 
 def test_mask_rejects_landmarks_of_the_wrong_shape():
