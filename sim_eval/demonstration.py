@@ -318,14 +318,18 @@ def script_serve_bread(
     width = croissant.size_m[1]
     open_grasp = opening_for_tip_distance(width * _u(rng, hp.squeeze))
     pre = grasp_point + np.array([0.0, -0.02, _u(rng, hp.approach_height_m)])
-    via = (
-        0.5 * (pre + eye) + np.array([0.1, 0.1, -0.35]) + rng.normal(0, hp.approach_via_jitter_m, 3)
-    )
+
+    def in_front_of_table(toward: np.ndarray, height: float) -> np.ndarray:
+        """A via point just in front of the table's edge: the hand rises before it reaches."""
+        jitter = rng.normal(0.0, hp.approach_via_jitter_m, 3)
+        x = 0.5 * (rest_pos[0] + toward[0]) + jitter[0]
+        return np.array([x, -0.06 + 0.3 * jitter[1], table_h + height + abs(jitter[2])])
 
     T_head_manip = make_T(_view_rotation(manip_ypr)[0] @ _R_VIEW_RGB, keys[-1].pos)
     shoulder = shoulder_position(T_head_manip[None])[0]
     rest_pos = shoulder + np.array([0.04, 0.02, -0.6])  # arm hanging by the side
     R_rest = _pinch_rotation(np.array([0.0, 1.0, 0.0]), np.array([0.1, 0.0, -1.0]))
+    via = in_front_of_table(pre, 0.16)
 
     lift = grasp_point + np.array([0.0, 0.0, _u(rng, hp.lift_height_m)])
     place_xy = plate.T[:2, 3] + rng.uniform(-hp.place_offset_m, hp.place_offset_m, 2)
@@ -364,7 +368,10 @@ def script_serve_bread(
     key(rng.uniform(0.35, 0.55) / speed, place, R_place, 1.0)
     up = place + np.array([0.0, -0.03, 0.08])
     key(dur(place, up, 0.1, 0.6), up, R_place, 1.0)
-    t_done = key(dur(up, rest_pos, 0.35, 1.0), rest_pos, R_rest, 0.7)
+    back = in_front_of_table(up, 0.12)
+    R_back = Slerp([0, 1], Rotation.from_matrix([R_place, R_rest]))(0.5).as_matrix()
+    key(dur(up, back, 0.3, 0.6), back, R_back, 0.85)
+    t_done = key(dur(back, rest_pos, 0.35, 0.7), rest_pos, R_rest, 0.7)
     bounds.append(("manipulation", t_manip, t_done))
     hold = _u(rng, tl.hold_s)
     duration = t_done + hold
