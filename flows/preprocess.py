@@ -1,9 +1,9 @@
 """The preprocess flow: registered recordings of a task -> one Parquet dataset (DESIGN.md 1, 3).
 
-Per recording: decode -> phases, retarget -> objects -> rows (latching, tokens), each a cached
-task (tasks/pipeline.py); then one dataset over every recording that got through. A recording
-whose stage raises a HumanEgoError (no manipulation phase, hands never tracked, an object not
-found) is reported with its reason and left out.
+Per recording: decode -> phases, retarget -> objects -> rows (latching, tokens) -> visual,
+each a cached task (tasks/pipeline.py); then one dataset over every recording that got
+through. A recording whose stage raises a HumanEgoError (no manipulation phase, hands never
+tracked, an object not found) is reported with its reason and left out.
 """
 
 from __future__ import annotations
@@ -24,16 +24,20 @@ from tasks.decode import DecodeParams
 from tasks.objects import ObjectParams
 from tasks.phases import PhaseParams
 from tasks.pipeline import (
+    STAGES,
+    VISUAL,
     DatasetParams,
     ObjectStageParams,
     RowParams,
     RowStageParams,
+    VisualStageParams,
     dataset_task,
     decode_task,
     objects_task,
     phases_task,
     retarget_task,
     rows_task,
+    visual_task,
 )
 from tasks.retarget import RetargetParams
 
@@ -49,6 +53,7 @@ class PreprocessParams(BaseModel, frozen=True):
     retarget: RetargetParams = Field(default_factory=RetargetParams)
     objects: ObjectParams = Field(default_factory=ObjectParams)
     rows: RowParams = Field(default_factory=RowParams)
+    visual: VisualStageParams = Field(default_factory=VisualStageParams)
     dataset: DatasetParams = Field(default_factory=DatasetParams)
 
 
@@ -114,7 +119,7 @@ def preprocess(
         decode, phases, retarget = (
             store.bind(t) for t in (decode_task, phases_task, retarget_task)
         )
-        objects, rows = store.bind(objects_task), store.bind(rows_task)
+        objects, rows, visual = (store.bind(t) for t in (objects_task, rows_task, visual_task))
         object_params = ObjectStageParams(task_spec=spec, objects=params.objects)
         row_params = RowStageParams(task_spec=spec, rows=params.rows)
 
@@ -124,7 +129,8 @@ def preprocess(
             p = phases.submit(d, params.phases)
             r = retarget.submit(d, params.retarget)
             o = objects.submit(d, p, object_params)
-            chains[recording.id] = [d, p, r, o, rows.submit(d, p, r, o, row_params)]
+            w = rows.submit(d, p, r, o, row_params)
+            chains[recording.id] = [d, p, r, o, w, visual.submit(d, o, w, params.visual)]
 
         failures: dict[str, str] = {}
         keys: dict[str, dict[str, str]] = {}
@@ -134,8 +140,7 @@ def preprocess(
                 failures[recording_id_] = reason
                 logger.warning("recording %s left out: %s", recording_id_, reason)
                 continue
-            names = ("decode", "phases", "retarget", "objects", "rows")
-            keys[recording_id_] = {n: f.result() for n, f in zip(names, chain, strict=True)}
+            keys[recording_id_] = {s.name: f.result() for s, f in zip(STAGES, chain, strict=True)}
         if not keys:
             return PreprocessSummary(
                 task=task_name,
@@ -152,9 +157,8 @@ def preprocess(
         )
         dataset_id = dataset(
             task_name,
-            {rid: k["rows"] for rid, k in keys.items()},
-            {rid: k["decode"] for rid, k in keys.items()},
-            {f"{rid}/{stage}": key for rid, k in keys.items() for stage, key in k.items()},
+            {rid: k[VISUAL.name] for rid, k in keys.items()},
+            keys,
             params.model_dump(mode="json"),
             params.dataset,
         )

@@ -1,10 +1,12 @@
 """The preprocessing stages as cached Prefect tasks (DESIGN.md 3): load inputs, call, write.
 
-Stage graph per recording (each arrow an artefact key passed on):
+Stage graph per recording (an arrow: the artefact key passed on), then one dataset:
 
-    recording ──> decode ──┬──> phases ──┬──> objects ──┐
-                           ├──> retarget ┼──────────────┴──> rows (latching, tokens)
-                           └─────────────┴──────────────────────^
+    recording -> decode -> phases -> objects
+                 decode -> retarget
+                 decode, phases, retarget, objects -> rows (latching, tokens, actions)
+                 decode, objects, rows -> visual (arm inpainted, gripper drawn)
+    every recording's rows and visual -> dataset
 
 Each task returns its artefact key; its Prefect cache key is that artefact key (storage/
 artefacts.py), so an unchanged rerun is all cache hits and a changed parameter reruns only its
@@ -14,17 +16,22 @@ killed run, a lost Prefect record) is reused, not rebuilt.
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 from prefect import task
 from pydantic import BaseModel, Field
 
 from schemas.constants import PALM_CENTER
 from schemas.errors import StageError
+from schemas.geometry import invert_T, transform_points
 from schemas.task_specs import TaskSpec
 from storage.artefacts import ArtefactStore, StageSpec
 from storage.datasets import DatasetCachePolicy, DatasetWriter, EpisodeMeta, dataset_id
@@ -39,22 +46,34 @@ from tasks.dataset import (
     latch_recording,
     split_recordings,
 )
-from tasks.decode import DECODE_VERSION, DecodedRecording, DecodeParams, write_decoded
+from tasks.decode import (
+    DECODE_VERSION,
+    FRAMES_PER_GROUP,
+    DecodedRecording,
+    DecodeParams,
+    encode_jpeg,
+    write_decoded,
+)
 from tasks.objects import ObjectParams, localize_objects, select_sweep_frames
+from tasks.perception.inpaint import horizontal_plane, make_inpainter
 from tasks.phases import PHASES_VERSION, PhaseParams, PhaseResult, detect_phases
 from tasks.recordings import open_recording
 from tasks.retarget import RETARGET_VERSION, RetargetParams, RetargetResult, retarget_hands
+from tasks.visual import VisualParams, background_plates, visual_frames
 
 log = logging.getLogger(__name__)
 
-OBJECTS_VERSION = "1"
+OBJECTS_VERSION = "2"
+VISUAL_VERSION = "1"
 
 DECODE = StageSpec("decode", DECODE_VERSION, ("recording_id",))
 PHASES = StageSpec("phases", PHASES_VERSION, ("decode_key",))
 RETARGET = StageSpec("retarget", RETARGET_VERSION, ("decode_key",))
 OBJECTS = StageSpec("objects", OBJECTS_VERSION, ("decode_key", "phases_key"))
 ROWS = StageSpec("rows", ROWS_VERSION, ("decode_key", "phases_key", "retarget_key", "objects_key"))
-STAGES = (DECODE, PHASES, RETARGET, OBJECTS, ROWS)
+VISUAL = StageSpec("visual", VISUAL_VERSION, ("decode_key", "objects_key", "rows_key"))
+VISUAL_IMAGES = "images.parquet"
+STAGES = (DECODE, PHASES, RETARGET, OBJECTS, ROWS, VISUAL)
 
 
 class ObjectStageParams(BaseModel, frozen=True):
@@ -176,8 +195,17 @@ def objects_task(decode_key: str, phases_key: str, params: ObjectStageParams) ->
             params.task_spec,
             params.objects,
         )
+        T_world_objects = np.stack([e.T_world_obj for e in estimates])
+        points_world = np.full(
+            (len(estimates), max(len(e.points_world) for e in estimates), 3), np.nan
+        )
+        for i, e in enumerate(estimates):
+            points_world[i, : len(e.points_world)] = e.points_world
         np.savez(
-            folder / "objects.npz", T_world_objects=np.stack([e.T_world_obj for e in estimates])
+            folder / "objects.npz",
+            T_world_objects=T_world_objects,
+            points_world=points_world,  # (M, P, 3) kept keypoints, NaN-padded
+            sweep_frames=np.asarray(sweep, np.int64),
         )
         report = {
             e.name: {
@@ -194,10 +222,16 @@ def objects_task(decode_key: str, phases_key: str, params: ObjectStageParams) ->
     return _build(OBJECTS, key, write)
 
 
-def load_object_poses(objects_key: str) -> np.ndarray:
-    """(M, 4, 4) world poses of the task's objects (task-spec order) at the sweep."""
+@dataclass(frozen=True)
+class ObjectSweep:
+    T_world_objects: np.ndarray  # (M, 4, 4) task-spec order
+    points_world: np.ndarray  # (M, P, 3) triangulated keypoints, NaN-padded
+    sweep_frames: np.ndarray  # (S,) the sweep's frame indices, in sweep order
+
+
+def load_objects(objects_key: str) -> ObjectSweep:
     with np.load(artefact_path(OBJECTS, objects_key) / "objects.npz") as data:
-        return data["T_world_objects"]
+        return ObjectSweep(**{k: data[k] for k in data.files})
 
 
 # --- rows (latching, tokens, actions, 2D trace) -------------------------------------------------
@@ -212,7 +246,11 @@ def rows_task(
         gripper = load_retarget(retarget_key)
         episodes = load_phases(phases_key).episodes
         T_world_objects = latch_recording(
-            episodes[0][0], gripper, load_object_poses(objects_key), params.task_spec, params.rows
+            episodes[0][0],
+            gripper,
+            load_objects(objects_key).T_world_objects,
+            params.task_spec,
+            params.rows,
         )
         for i, (first, last) in enumerate(episodes):
             rows = episode_rows(
@@ -241,6 +279,92 @@ def load_rows(rows_key: str) -> list[EpisodeRows]:
     return [EpisodeRows.load(p) for p in sorted(folder.glob("episode-*.npz"))]
 
 
+# --- visual (arm removed, virtual gripper and object keypoints drawn) ---------------------------
+
+
+class VisualStageParams(BaseModel, frozen=True):
+    visual: VisualParams = Field(default_factory=VisualParams)
+    # Sweep frames kept as background plates for inpainting (evenly spaced over the sweep).
+    num_plates: int = Field(6, ge=1)
+
+
+_IMAGES_SCHEMA = pa.schema(
+    [
+        pa.field("episode", pa.int64()),
+        pa.field("frame_index", pa.int64()),
+        pa.field("jpeg", pa.binary()),
+    ]
+)
+
+
+@task(name="visual", cache_policy=VISUAL.cache_policy)
+def visual_task(decode_key: str, objects_key: str, rows_key: str, params: VisualStageParams) -> str:
+    """Policy images of every kept frame (paper 3.2), one Parquet file of JPEGs."""
+
+    def write(folder: Path) -> None:
+        decoded = load_decoded(decode_key)
+        arrays, K = decoded.arrays, decoded.camera.K
+        objects = load_objects(objects_key)
+        sweep = objects.sweep_frames
+        picks = sweep[
+            np.linspace(0, len(sweep) - 1, min(params.num_plates, len(sweep))).round().astype(int)
+        ]
+        plates = background_plates(
+            decoded.iter_images_at(picks),
+            K,
+            arrays.T_world_camera[picks],
+            arrays.landmarks_world[picks],
+            params.visual,
+        )
+        inpainter = make_inpainter(
+            params.visual.inpaint, plates, horizontal_plane(objects.points_world)
+        )
+        # Keypoints ride with their object: in its own frame once, then through its poses.
+        points_obj = transform_points(
+            invert_T(objects.T_world_objects)[:, None], objects.points_world
+        )
+        with pq.ParquetWriter(folder / VISUAL_IMAGES, _IMAGES_SCHEMA) as writer:
+            for episode, rows in enumerate(load_rows(rows_key)):
+                sl = slice(rows.first_frame, rows.last_frame + 1)
+                T_world_objects = rows.T_world_ref @ rows.T_ref_objects  # (n, M, 4, 4)
+                frames = visual_frames(
+                    decoded.iter_images(rows.first_frame, rows.last_frame + 1),
+                    K,
+                    arrays.T_world_camera[sl],
+                    arrays.landmarks_world[sl],
+                    rows.T_world_ref @ rows.T_ref_ee,
+                    rows.hand_valid,
+                    rows.grasp,
+                    rows.grasp_closed,
+                    transform_points(T_world_objects[:, :, None], points_obj[None]),
+                    params.visual,
+                    inpainter,
+                )
+                jpegs = (encode_jpeg(f.rendered, params.visual.jpeg_quality) for f in frames)
+                for start in range(0, rows.length, FRAMES_PER_GROUP):
+                    chunk = list(itertools.islice(jpegs, FRAMES_PER_GROUP))
+                    first = rows.first_frame + start
+                    table = {
+                        "episode": [episode] * len(chunk),
+                        "frame_index": list(range(first, first + len(chunk))),
+                        "jpeg": chunk,
+                    }
+                    writer.write_table(pa.table(table, schema=_IMAGES_SCHEMA))
+
+    key = VISUAL.key(params, decode_key=decode_key, objects_key=objects_key, rows_key=rows_key)
+    return _build(VISUAL, key, write)
+
+
+def load_visual_jpeg(visual_key: str, episode: int) -> list[bytes]:
+    """The policy images (JPEG) of one episode's kept frames, in frame order."""
+    table = pq.read_table(
+        artefact_path(VISUAL, visual_key) / VISUAL_IMAGES,
+        columns=["jpeg"],
+        filters=[("episode", "=", episode)],
+    )
+    return table["jpeg"].to_pylist()
+
+
 # --- dataset ------------------------------------------------------------------------------------
 
 
@@ -252,15 +376,14 @@ class DatasetParams(BaseModel, frozen=True):
 def dataset_task(
     task_name: str,
     recording_keys: dict[str, str],
-    decode_keys: dict[str, str],
-    stage_keys: dict[str, str],
+    stage_keys: dict[str, dict[str, str]],
     stage_params: dict[str, dict],
     params: DatasetParams,
 ) -> str:
-    """Write the Parquet dataset of the recordings' rows; returns its id (content-addressed).
+    """Write the Parquet dataset of the recordings; returns its id (content-addressed).
 
-    `recording_keys` maps each recording to its rows key, which determines everything else.
-    Until the visual stage is wired in, the image column holds the undistorted frame.
+    `recording_keys` maps each recording to its last stage's (visual) key, which determines
+    everything else; `stage_keys` holds every stage's key per recording.
     """
     datasets_dir = get_settings().path("datasets")
     ds_id = dataset_id(task_name, recording_keys, params)
@@ -271,10 +394,10 @@ def dataset_task(
     frame_dt_ns: list[np.ndarray] = []
     with DatasetWriter(datasets_dir, ds_id) as writer:
         for recording_id in sorted(recording_keys):
-            decoded = load_decoded(decode_keys[recording_id])
+            keys = stage_keys[recording_id]
+            decoded = load_decoded(keys[DECODE.name])
             frame_dt_ns.append(np.diff(decoded.arrays.timestamps_ns))
-            for rows in load_rows(recording_keys[recording_id]):
-                images = list(decoded.iter_jpeg(rows.first_frame, rows.last_frame + 1))
+            for episode, rows in enumerate(load_rows(keys[ROWS.name])):
                 meta = EpisodeMeta(
                     recording_id=recording_id,
                     first_frame=rows.first_frame,
@@ -283,7 +406,11 @@ def dataset_task(
                     T_world_ref=rows.T_world_ref,
                     intrinsics=decoded.camera.intrinsics,
                 )
+                images = load_visual_jpeg(keys[VISUAL.name], episode)
                 writer.add_episode(meta, frame_columns(rows, images))
         fps = 1e9 / float(np.median(np.concatenate(frame_dt_ns)))
-        writer.finish(task_name, sorted(recording_keys), stage_keys, stage_params, fps)
+        flat_keys = {
+            f"{rid}/{stage}": key for rid, k in stage_keys.items() for stage, key in k.items()
+        }
+        writer.finish(task_name, sorted(recording_keys), flat_keys, stage_params, fps)
     return ds_id
