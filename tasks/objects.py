@@ -26,7 +26,6 @@ import cv2
 import numpy as np
 import pycolmap
 from pydantic import BaseModel, Field
-from scipy.optimize import least_squares
 from scipy.spatial.distance import pdist
 
 from schemas.errors import StageError
@@ -217,24 +216,59 @@ def track_residuals(
     return np.stack([np.sum(r * normals, axis=-1), along], axis=-1)
 
 
-def _refine_huber(
-    uv: np.ndarray,
+def _projection_jacobian(
+    K: np.ndarray, T_world_cam: np.ndarray, points_world: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (F, P, 2) of points (P, 3) in cameras (F, 4, 4) and their Jacobian (F, P, 2, 3)."""
+    cam_from_world = world_to_camera(T_world_cam)
+    R = cam_from_world[:, :, :3]
+    pc = np.einsum("fij,pj->fpi", R, points_world) + cam_from_world[:, None, :, 3]
+    z = np.where(np.abs(pc[..., 2]) > 1e-9, pc[..., 2], 1e-9)
+    x, y = pc[..., 0] / z, pc[..., 1] / z
+    uv = np.stack([K[0, 0] * x + K[0, 2], K[1, 1] * y + K[1, 2]], axis=-1)
+    du = K[0, 0] / z[..., None] * (R[:, None, 0] - x[..., None] * R[:, None, 2])
+    dv = K[1, 1] / z[..., None] * (R[:, None, 1] - y[..., None] * R[:, None, 2])
+    return uv, np.stack([du, dv], axis=-2)
+
+
+def refine_huber(
+    tracks: np.ndarray,
+    visible: np.ndarray,
     tangents: np.ndarray,
     K: np.ndarray,
     T_world_cam: np.ndarray,
-    x0: np.ndarray,
+    initial_world: np.ndarray,
     params: ObjectParams,
+    iterations: int = 10,  # the points then move by under 1 mm
 ) -> np.ndarray:
-    """One point's Huber least-squares fit of its contour-aware residuals over its views
-    (uv, tangents: (V, 2); view 0 is the query frame)."""
-
-    def residual(x: np.ndarray) -> np.ndarray:
-        projected = project(K, T_world_cam, x[None])[0]
-        return track_residuals(
-            projected, uv[:, None], tangents[:, None], params.tangent_weight
-        ).ravel()
-
-    return least_squares(residual, x0, loss="huber", f_scale=params.huber_scale_px).x
+    """Huber least squares of every point's contour-aware residuals (`track_residuals`) over
+    its visible views, all points at once: Gauss–Newton with iteratively reweighted residuals
+    (the Huber weight min(1, scale / |r|) per residual), started at `initial_world` (P, 3)."""
+    X = np.nan_to_num(initial_world).copy()
+    normals = np.stack([-tangents[..., 1], tangents[..., 0]], axis=-1)
+    along_weight = np.full(visible.shape, params.tangent_weight)
+    along_weight[0] = 1.0
+    mask = visible[..., None].astype(np.float64)  # (F, P, 1)
+    for _ in range(iterations):
+        uv, J_uv = _projection_jacobian(K, T_world_cam, X)
+        r = np.nan_to_num(track_residuals(uv, tracks, tangents, params.tangent_weight))
+        J = np.stack(
+            [
+                np.einsum("fpk,fpkj->fpj", normals, J_uv),
+                along_weight[..., None] * np.einsum("fpk,fpkj->fpj", tangents, J_uv),
+            ],
+            axis=-2,
+        )  # (F, P, 2, 3)
+        J = np.nan_to_num(J)
+        w = mask * np.minimum(1.0, params.huber_scale_px / np.maximum(np.abs(r), 1e-12))
+        wJ = w[..., None] * J
+        H = np.einsum("fpki,fpkj->pij", wJ, J) + 1e-9 * np.eye(3)
+        g = np.einsum("fpki,fpk->pi", wJ, r)
+        step = -np.linalg.solve(H, g[..., None])[..., 0]
+        X += step
+        if np.abs(step).max() < 1e-6:  # metres
+            break
+    return np.where(np.isfinite(initial_world), X, np.nan)
 
 
 def _refine_pycolmap(
@@ -272,6 +306,10 @@ def refine_points(
     """Robustly refined world points (P, 3); NaN where the refinement fails or a track has too
     few views. `initial_world` is the DLT solution, where the Huber fit starts; pycolmap's
     RANSAC treats tracks as exact point correspondences and ignores `tangents`."""
+    enough = (visible.sum(axis=0) >= params.min_views) & np.all(np.isfinite(initial_world), axis=1)
+    if params.refinement == "huber":
+        refined = refine_huber(tracks, visible, tangents, K, T_world_cam, initial_world, params)
+        return np.where(enough[:, None], refined, np.nan)
     refined = np.full_like(initial_world, np.nan)
     camera = pycolmap.Camera(
         model="PINHOLE",
@@ -279,23 +317,17 @@ def refine_points(
         height=image_hw[0],
         params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]],
     )
-    for p in range(tracks.shape[1]):
+    for p in np.flatnonzero(enough):
         views = np.flatnonzero(visible[:, p])
-        if len(views) < params.min_views or not np.all(np.isfinite(initial_world[p])):
-            continue
-        uv, poses = tracks[views, p], T_world_cam[views]
-        if params.refinement == "huber":
-            refined[p] = _refine_huber(uv, tangents[views, p], K, poses, initial_world[p], params)
-        else:
-            point = _refine_pycolmap(
-                uv,
-                camera,
-                poses,
-                params.max_reprojection_error_px,
-                params.min_triangulation_angle_deg,
-            )
-            if point is not None:
-                refined[p] = point
+        point = _refine_pycolmap(
+            tracks[views, p],
+            camera,
+            T_world_cam[views],
+            params.max_reprojection_error_px,
+            params.min_triangulation_angle_deg,
+        )
+        if point is not None:
+            refined[p] = point
     return refined
 
 

@@ -12,9 +12,7 @@ from hypothesis import strategies as st
 
 from schemas.errors import StageError
 from schemas.task_specs import SERVE_BREAD, AppearanceHint, ObjectSpec, TaskSpec
-from sim_eval.ground_truth import read_ground_truth
 from sim_eval.synth import SynthParams
-from tasks.decode import DecodeParams, write_decoded
 from tasks.objects import (
     ObjectParams,
     SweepParams,
@@ -27,8 +25,7 @@ from tasks.objects import (
     select_sweep_frames,
     triangulate_dlt,
 )
-from tasks.recordings import open_recording
-from tests.fixtures.objects import SweepScene, look_at
+from tests.fixtures.objects import SweepScene, localize_synthetic, long_axis_error_deg, look_at
 
 K = np.array([[300.0, 0.0, 319.5], [0.0, 300.0, 239.5], [0.0, 0.0, 1.0]])
 IMAGE_HW = (480, 640)
@@ -189,12 +186,8 @@ def test_sweep_without_camera_motion_is_a_stage_error() -> None:
         select_sweep_frames(t_ns, poses, 0, SweepParams())
 
 
-def long_axis_error_deg(T_world_obj: np.ndarray, axis: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(min(1.0, abs(T_world_obj[:3, 0] @ axis)))))
-
-
 # pycolmap's RANSAC takes LK's contour tracks as exact correspondences, so their slide along
-# the silhouette costs it accuracy on the textureless plate (about 2.1 cm here).
+# the silhouette costs it accuracy on the textureless plate (about 2.3 cm here).
 @pytest.mark.parametrize(("refinement", "max_error_m"), [("huber", 0.02), ("pycolmap", 0.025)])
 def test_localize_objects_on_a_rendered_sweep_within_bounds(
     sweep_scene: SweepScene, refinement: str, max_error_m: float
@@ -241,32 +234,6 @@ def test_localize_objects_checks_frames_against_poses(sweep_scene: SweepScene) -
             SERVE_BREAD,
             ObjectParams(),
         )
-
-
-def localize_synthetic(upload: Path, folder: Path) -> dict[str, tuple[float, float | None]]:
-    """Decode a synthetic upload, localize its objects from the sweep before the true first
-    manipulation frame, and return each object's (position error m, long-axis error deg)."""
-    decoded = write_decoded(open_recording(upload), DecodeParams(), folder)
-    truth = read_ground_truth(upload)
-    first_manipulation = int(np.flatnonzero(truth.array("phase") == "manipulation")[0])
-    params = ObjectParams()
-    arrays = decoded.arrays
-    idx = select_sweep_frames(
-        arrays.timestamps_ns, arrays.T_world_camera, first_manipulation, params.sweep
-    )
-    window = list(decoded.iter_images(int(idx.min()), int(idx.max()) + 1))
-    images = (window[i - idx.min()] for i in idx)
-    estimates = localize_objects(
-        images, decoded.camera.K, arrays.T_world_camera[idx], SERVE_BREAD, params
-    )
-    errors = {}
-    for estimate in estimates:
-        T_true = truth.array(f"{estimate.name}_T_world")[idx[0]]
-        position_m = float(np.linalg.norm(estimate.T_world_obj[:3, 3] - T_true[:3, 3]))
-        elongated = SERVE_BREAD.object(estimate.name).elongated
-        axis_deg = long_axis_error_deg(estimate.T_world_obj, T_true[:3, 0]) if elongated else None
-        errors[estimate.name] = (position_m, axis_deg)
-    return errors
 
 
 def _made(folder: Path) -> Path:
