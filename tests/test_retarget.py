@@ -191,3 +191,21 @@ def test_grasp_at_the_threshold_does_not_flicker():
     assert all(b - a + 1 >= p.min_grasp_run_frames for a, b in interior)
     raw = grasp_from_landmarks(lm[:, 0], p.d_min_m, p.d_max_m) < p.closed_below
     assert len(runs(raw)) > 3 * len(runs(r.grasp_closed[:, 0]))  # the raw signal does flicker
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    offsets=st.lists(st.floats(-0.03, 0.03), min_size=15, max_size=15),
+    rotvec=st.lists(st.floats(-3, 3), min_size=3, max_size=3),
+)
+def test_gripper_pose_is_a_rigid_transform_that_moves_with_the_hand(offsets, rotvec):
+    lm = clean_hands(1, 11).landmarks_world[0, 1].copy()
+    lm[[WRIST, THUMB_MCP, THUMB_TIP, INDEX_MCP, INDEX_TIP]] += np.reshape(offsets, (5, 3)) * 0.3
+    G = make_T(Rotation.from_rotvec(rotvec).as_matrix(), np.array([0.3, -1.0, 2.0]))
+    T = gripper_pose_from_keypoints(lm)
+    R = T[:3, :3]
+    np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-9)
+    assert np.linalg.det(R) == pytest.approx(1.0)
+    np.testing.assert_allclose(
+        gripper_pose_from_keypoints(transform_points(G, lm)), G @ T, atol=1e-9
+    )
