@@ -10,15 +10,20 @@ import av
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from projectaria_tools.core import calibration, mps
+from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
-from schemas.constants import PALM_CENTER
-from schemas.geometry import invert_T, rotation_angle, transform_points
+from schemas.constants import INDEX_TIP, PALM_CENTER, THUMB_TIP
+from schemas.geometry import invert_T, make_T, rotation_angle, transform_points
 from schemas.task_specs import SERVE_BREAD
 from sim_eval.demonstration import DemoParams, HandParams, TimelineParams, script_demonstration
+from sim_eval.fisheye import DEFAULT_CALIBRATION_JSON, fisheye_warp, rgb_calibration
 from sim_eval.ground_truth import read_ground_truth, render_ground_truth
-from sim_eval.scenes import SceneCondition, sample_layout
+from sim_eval.human import SKELETON_BONES, hand_landmarks_local, landmarks_world
+from sim_eval.scenes import TABLE_SIZE_XY, TABLE_THICKNESS, SceneCondition, sample_layout
 from sim_eval.synth import generate_uploads
 from tasks.ingest import is_complete, uploads_in
 from tasks.recordings import open_recording
@@ -321,3 +326,81 @@ def test_cli_synth_writes_uploads_with_done_markers(tmp_path: Path) -> None:
     assert result.exit_code == 0, result.output
     names = sorted(p.name for p in (tmp_path / "serve_bread").iterdir())
     assert len([n for n in names if n.endswith(".done")]) == 2
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    opening=st.floats(0.0, 1.0),
+    rotvec=st.tuples(*[st.floats(-3.0, 3.0)] * 3),
+    position=st.tuples(*[st.floats(-1.0, 1.0)] * 3),
+    mirror=st.booleans(),
+)
+def test_hand_is_rigid_and_pinches_at_its_pinch_frame(opening, rotvec, position, mirror) -> None:
+    """Bones keep their length at every opening; the tip midpoint sits at the pinch frame."""
+    T = make_T(Rotation.from_rotvec(rotvec).as_matrix(), np.array(position))
+    lm = landmarks_world(T, opening, mirror)
+    rest = hand_landmarks_local(1.0, mirror)
+    for i, j, _ in SKELETON_BONES[:14]:  # the finger bones (palm bones are fixed anyway)
+        assert np.isclose(
+            np.linalg.norm(lm[i] - lm[j]), np.linalg.norm(rest[i] - rest[j]), atol=1e-6
+        )
+    assert np.allclose((lm[THUMB_TIP] + lm[INDEX_TIP]) / 2, position, atol=1e-9)
+    if mirror:  # the left hand is the right hand's mirror image
+        right = hand_landmarks_local(opening, False)
+        assert np.allclose(hand_landmarks_local(opening, True), right * [-1, 1, 1])
+
+
+def test_pinch_closes_thumb_and_index() -> None:
+    distances = [
+        np.linalg.norm(np.subtract(*hand_landmarks_local(o)[[THUMB_TIP, INDEX_TIP]]))
+        for o in np.linspace(0.0, 1.0, 11)
+    ]
+    assert np.all(np.diff(distances) > 0)  # opening more opens the pinch
+    assert distances[0] < 0.03 and distances[-1] > 0.08
+
+
+def test_fisheye_warp_puts_a_ray_where_the_calibration_projects_it() -> None:
+    json_text = DEFAULT_CALIBRATION_JSON.read_text()
+    camera = rgb_calibration(json_text, 704)
+    warp = fisheye_warp(json_text, 704, 512, 124.0)
+    f = 256 / np.tan(np.deg2rad(62.0))
+    for ray in ([0.0, 0.0, 1.0], [0.3, -0.2, 1.0], [-0.6, 0.5, 1.0], [0.9, 0.9, 1.0]):
+        x, y, z = ray
+        # The upright pinhole (MuJoCo camera): column from -y, row from +x of the stored frame.
+        pinhole = np.zeros((512, 512), np.float32)
+        col, row = 255.5 - f * y / z, 255.5 + f * x / z
+        r, c = round(row), round(col)
+        pinhole[r - 1 : r + 2, c - 1 : c + 2] = 1
+        fisheye = warp(pinhole)
+        vs, us = np.nonzero(fisheye > 0.2)
+        expected = camera.project(np.array(ray))
+        assert np.hypot(us.mean() - expected[0], vs.mean() - expected[1]) < 2.0, ray
+
+
+def test_frames_are_stored_rotated_as_aria_stores_them(synthetic_upload: Path) -> None:
+    """Rotating a stored frame 90 degrees clockwise makes it upright: world up is image up."""
+    recording = open_recording(synthetic_upload)
+    camera = recording.rgb_calibration
+    gt = read_ground_truth(synthetic_upload)
+    T = gt.array("T_world_rgb")[-1]
+    ahead = T[:3, 3] + T[:3, 2] * 1.0
+    above, below = (
+        camera.project(transform_points(invert_T(T), ahead + dz * np.array([0.0, 0.0, 1.0])))
+        for dz in (0.2, -0.2)
+    )
+    h = camera.get_image_size()[1]
+    # cv2.ROTATE_90_CLOCKWISE maps stored (u, v) to upright (h - 1 - v, u): upright row = u.
+    assert above[0] < below[0]
+    assert abs((h - 1 - above[1]) - (h - 1 - below[1])) < abs(above[0] - below[0])
+
+
+def test_hand_never_passes_through_the_table_top() -> None:
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        layout = sample_layout("serve_bread", rng)
+        demo = script_demonstration(layout, rng)
+        t = np.arange(0.0, demo.duration_s, 1 / 30)
+        lm = demo.hand(t)[0][(t > demo.phase_bounds[-2][1])]  # manipulation and hold
+        height = lm[..., 2] - layout.table_height_m
+        over_table = (lm[..., 1] > 0) & (np.abs(lm[..., 0]) < TABLE_SIZE_XY[0] / 2)
+        assert not (over_table & (height < 0.0) & (height > -TABLE_THICKNESS)).any(), seed
