@@ -6,12 +6,18 @@ through the sweep, triangulate every track by DLT over all its visible views, re
 reject tracks that do not fit, and take the centroid of the rest as the position and their
 principal axes as the orientation.
 
-The keypoints lie on the silhouette, not on the object's centre. For the shapes of our tasks the
-bias of the centroid is small: the silhouette of a flat round plate seen from above is its rim,
-whose centroid is the plate's centre at rim height (a few mm above the plate's mid-plane); the
-occluding contour of a capsule-like croissant lies around its waist, whose centroid is on its
-axis, shifted towards the camera by r^2/d (under 1 mm at r = 2.5 cm, d = 0.5 m). No correction
-is applied.
+Two departures from the paper, both because the default tracker is Lucas–Kanade, not
+CoTracker3: `select_sweep_frames` orders the sweep from the frame nearest manipulation backwards
+(objects are largest there, and a head pan that mostly rotates needs the walk-in before it for
+parallax), and the default Huber refinement down-weights each track's residual along its
+contour (`track_residuals`), where LK slides on a textureless silhouette.
+
+The keypoints lie on the silhouette, not on the object's centre, and no correction is applied:
+the silhouette of a flat round plate seen from above is its rim, whose centroid is the plate's
+centre at rim height; the occluding contour of a capsule-like croissant lies around its waist,
+whose centroid is on its axis. Measured on synthetic Serve Bread recordings (benchmarks/
+bench_objects.py --synthetic), the croissant's centroid sits about 1 cm towards the camera and
+the plate's within 1 cm, inside the issue's 2 cm bound.
 """
 
 from __future__ import annotations
@@ -78,9 +84,12 @@ class ObjectParams(BaseModel):
 class ObjectEstimate:
     """One object's world pose from the sweep.
 
+    T_world_obj: (4, 4), position = centroid of the kept points, rotation by the orientation
+    backend (principal axes: tasks/perception/orientation.py for the axis conventions).
     points_world: (P, 3) the kept triangulated keypoints; keypoints_first_frame: (P, 2) the
     same keypoints in pixels of the first sweep frame. reprojection_error_px: mean over kept
-    tracks of their RMS error in inlier views; num_views: median inlier views per kept track.
+    tracks of their RMS contour-aware residual (`track_residuals`) in inlier views;
+    num_views: median inlier views per kept track.
     """
 
     name: str
