@@ -98,7 +98,7 @@ class Policy:
             "image": torch.from_numpy(np.ascontiguousarray(image))[None],
             "ict": torch.from_numpy(ict)[None],
             "ict_mask": torch.from_numpy(mask)[None],
-            "anchor_uv": torch.from_numpy(np.asarray(uv, np.float32))[None],
+            "anchor_uv": torch.from_numpy(np.array(uv, np.float32))[None],
             "anchor_uv_mask": torch.tensor([obs.anchor_uv is not None]),
         }
         return {k: v.to(self.device) for k, v in batch.items()}

@@ -177,6 +177,7 @@ def train_policy(
         }
         row |= evaluate_policy(ema, data, norm, val_frames, cfg, device)
         metrics.append(row)
+        losses.clear()  # train_loss is the mean since the previous checkpoint
         state = {
             "step": step,
             "total_steps": total,

@@ -1,0 +1,108 @@
+"""Policy data loading: chunk slicing, episode-end masks, normalisation, augmentations."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from schemas.constants import CHUNK_SIZE
+from tasks.policy.config import AugmentConfig
+from tasks.policy.data import (
+    POS_DIMS,
+    EpochBatches,
+    Normalizer,
+    crop_image,
+    crop_points,
+    load_policy_data,
+    make_batch,
+    make_loader,
+    random_crop_box,
+)
+
+
+@pytest.fixture(scope="module")
+def data(small_dataset):
+    return load_policy_data(small_dataset)
+
+
+@pytest.fixture(scope="module")
+def norm(data):
+    return Normalizer.from_stats(data.stats)
+
+
+def test_chunks_are_the_next_k_frames_and_masked_past_the_episode_end(data, norm):
+    end = int(data.episode_end[0])  # first episode: rows [0, end)
+    frames = np.array([0, end - 10, end - 1])
+    batch = make_batch(data, norm, frames, None, AugmentConfig())
+    expected = norm.normalise_actions(data.action[0:CHUNK_SIZE])
+    np.testing.assert_allclose(batch["action"][0], expected, atol=1e-6)
+    valid_steps = batch["action_mask"].any(-1)  # (B, K)
+    assert valid_steps[0].all()
+    assert valid_steps[1, :10].all() and not valid_steps[1, 10:].any()
+    assert valid_steps[2, :1].all() and not valid_steps[2, 1:].any()
+    # Past the end, targets never leak frames of the next episode.
+    np.testing.assert_allclose(batch["action"][1, 9], norm.normalise_actions(data.action[end - 1]))
+    assert not batch["object_motion_mask"][1, 10:].any()
+    assert not batch["trace_2d_mask"][1, 10:].any()
+    # Latent consistency looks K frames ahead: only the first frame's target exists.
+    assert batch["future_hands_mask"][0, 1] and not batch["future_hands_mask"][1:].any()
+    np.testing.assert_allclose(batch["future_hands"][0], data.ict[CHUNK_SIZE, :2])
+
+
+def test_absent_left_hand_is_masked_and_only_positions_are_normalised(data, norm):
+    batch = make_batch(data, norm, np.array([5]), None, AugmentConfig())
+    assert not batch["action_mask"][0, :, :10].any() and batch["action_mask"][0, :, 10:].all()
+    raw = data.action[5:55]
+    np.testing.assert_allclose(batch["action"][0, :, 13:20], raw[:, 13:20])  # 6D rot + grasp
+    pos = batch["action"][0][:, POS_DIMS[3:]] * norm.hand_pos_std[1] + norm.hand_pos_mean[1]
+    np.testing.assert_allclose(pos, raw[:, 10:13], atol=1e-5)
+
+
+def test_random_crop_moves_the_2d_targets_with_the_image():
+    rng = np.random.default_rng(3)
+    cfg = AugmentConfig(crop_p=1.0)
+    for _ in range(5):
+        uv = rng.uniform(0.3, 0.7, 2)
+        image = np.zeros((240, 320, 3), np.uint8)
+        cv2.circle(image, (int(uv[0] * 320), int(uv[1] * 240)), 3, (255, 255, 255), -1)
+        box = random_crop_box(rng, cfg)
+        assert box != (0, 0, 320, 240)
+        cropped = crop_image(image, box)
+        ys, xs = np.nonzero(cropped[..., 0] > 128)
+        seen = np.array([xs.mean() / 320, ys.mean() / 240])
+        drawn = np.array([int(uv[0] * 320) + 0.5, int(uv[1] * 240) + 0.5]) / [320, 240]
+        np.testing.assert_allclose(crop_points(drawn, box), seen, atol=2.5 / 240)
+
+
+def test_augmented_batch_moves_anchor_and_trace_together(data, norm):
+    cfg = AugmentConfig(crop_p=1.0, substep_p=0.0)
+    frames = np.arange(0, 64, 8)
+    plain = make_batch(data, norm, frames, None, cfg)
+    aug = make_batch(data, norm, frames, np.random.default_rng(0), cfg)
+    assert not np.allclose(plain["anchor_uv"], aug["anchor_uv"])
+    np.testing.assert_allclose(aug["anchor_uv"], aug["trace_2d"][:, 0, 2], atol=1e-6)
+    assert aug["image"].dtype == np.uint8 and aug["image"].shape == (8, 240, 320, 3)
+
+
+def test_augmentations_are_fresh_each_epoch_and_repeat_for_the_same_seed(data, norm):
+    frames = data.frames("train")
+
+    def first(seed, epoch):
+        return EpochBatches(data, norm, frames, 8, AugmentConfig(), seed, epoch, True)[0]
+
+    a, again, other_epoch = first(0, 0), first(0, 0), first(0, 1)
+    assert all(torch.equal(a[k], again[k]) for k in a)
+    assert not torch.equal(a["image"], other_epoch["image"])
+    batches = EpochBatches(data, norm, frames, 8, AugmentConfig(), 0, 0, True)
+    batches.batches[1] = batches.batches[0]  # same frames at another batch index
+    assert not torch.equal(batches[0]["image"], batches[1]["image"])
+
+
+def test_worker_processes_deliver_the_same_batches_from_any_start(data, norm):
+    batches = EpochBatches(data, norm, data.frames("train"), 16, AugmentConfig(), 7, 2, True)
+    loaded = list(make_loader(batches, num_workers=2, start=3))
+    assert len(loaded) == len(batches) - 3
+    direct = batches[3]
+    assert all(torch.equal(loaded[0][k], direct[k]) for k in direct)
