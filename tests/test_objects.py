@@ -25,6 +25,7 @@ from tasks.objects import (
     select_sweep_frames,
     triangulate_dlt,
 )
+from tasks.perception import PerceptionBackends, PerceptionParams, build_backends
 from tests.fixtures.objects import SweepScene, localize_synthetic, long_axis_error_deg, look_at
 
 K = np.array([[300.0, 0.0, 319.5], [0.0, 300.0, 239.5], [0.0, 0.0, 1.0]])
@@ -233,6 +234,54 @@ def test_localize_objects_checks_frames_against_poses(sweep_scene: SweepScene) -
             sweep_scene.T_world_cam[:29],
             SERVE_BREAD,
             ObjectParams(),
+        )
+
+
+class EmptySegmenter:
+    def segment(self, image: np.ndarray, box_xyxy: tuple[float, float, float, float]) -> np.ndarray:
+        return np.zeros(image.shape[:2], bool)
+
+
+class LosingTracker:
+    """Loses every point after the first frame (an occluded or textureless sweep)."""
+
+    def track(self, frames, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        num = sum(1 for _ in frames)
+        tracks = np.full((num, len(points), 2), np.nan)
+        tracks[0] = points
+        visible = np.zeros((num, len(points)), bool)
+        visible[0] = True
+        return tracks, visible
+
+
+def _backends_with(**replace) -> PerceptionBackends:
+    defaults = build_backends(PerceptionParams())
+    return PerceptionBackends(**{**defaults.__dict__, **replace})
+
+
+def test_an_empty_segmentation_is_a_stage_error(sweep_scene: SweepScene) -> None:
+    backends = _backends_with(segmenter=EmptySegmenter())
+    with pytest.raises(StageError, match=r"object 'croissant': segmentation .* is empty"):
+        localize_objects(
+            sweep_scene.images,
+            sweep_scene.K,
+            sweep_scene.T_world_cam,
+            SERVE_BREAD,
+            ObjectParams(),
+            backends,
+        )
+
+
+def test_an_object_whose_tracks_are_all_lost_is_a_stage_error(sweep_scene: SweepScene) -> None:
+    backends = _backends_with(tracker=LosingTracker())
+    with pytest.raises(StageError, match="object 'croissant': only 0 of 32 keypoint tracks"):
+        localize_objects(
+            sweep_scene.images,
+            sweep_scene.K,
+            sweep_scene.T_world_cam,
+            SERVE_BREAD,
+            ObjectParams(),
+            backends,
         )
 
 
