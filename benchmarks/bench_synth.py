@@ -15,8 +15,6 @@ from pathlib import Path
 
 import numpy as np
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-
 
 def _seed_near(duration_s: float) -> tuple[int, float]:
     """The seed (of the first 50) whose scripted episode is closest to `duration_s`."""

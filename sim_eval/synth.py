@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import os
 import queue
 import shutil
 import threading
@@ -288,7 +287,6 @@ def generate_episode(
 
 def _generate_one(task: str, seed: int, index: int, inbox_task: Path, params: SynthParams) -> Path:
     """Write into a hidden folder, rename into place, then drop the `.done` marker (ingest)."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
     name = episode_name(task, seed, index)
     partial = inbox_task / f".{name}.partial"
     shutil.rmtree(partial, ignore_errors=True)
