@@ -21,9 +21,8 @@ def preview_dataset_episode(dataset_id: str, episode: int, out: Path | None) -> 
     from tqdm import tqdm
 
     from tasks.objects import ObjectParams, select_sweep_frames
-    from tasks.perception.inpaint import horizontal_plane, make_inpainter
     from tasks.pipeline import load_decoded, load_phases, load_rows
-    from tasks.visual import VisualParams, background_plates, visual_frames, write_episode_preview
+    from tasks.visual import VisualParams, episode_visual_frames, write_episode_preview
 
     settings = get_settings()
     registry = Registry.from_settings(settings)
@@ -42,41 +41,13 @@ def preview_dataset_episode(dataset_id: str, episode: int, out: Path | None) -> 
             ("decode", "phases", "rows")}  # fmt: skip
     decoded = load_decoded(keys["decode"])
     rows = next(r for r in load_rows(keys["rows"]) if r.first_frame == meta["first_frame"])
-    arrays, K = decoded.arrays, decoded.camera.K
-    params = VisualParams()
-
-    # Plates from the scene sweep before the recording's first manipulation (paper E.1).
+    arrays = decoded.arrays
+    # The scene sweep before the recording's first manipulation (paper E.1) gives the plates.
     first = load_phases(keys["phases"]).episodes[0][0]
     sweep = select_sweep_frames(
         arrays.timestamps_ns, arrays.T_world_camera, first, ObjectParams().sweep
     )
-    plates = background_plates(
-        decoded.iter_images_at(sweep),
-        K,
-        arrays.T_world_camera[sweep],
-        arrays.landmarks_world[sweep],
-        params,
-    )
-    T_world_objects = rows.T_world_ref @ rows.T_ref_objects  # (n, M, 4, 4)
-    # Object centres sit a centimetre or two above the table; for the mostly rotating sweep
-    # camera that height error moves the warped plate by well under a pixel.
-    plane = horizontal_plane(T_world_objects[:, :, :3, 3])
-    inpainter = make_inpainter(params.inpaint, plates, plane)
-
-    span = slice(rows.first_frame, rows.last_frame + 1)
-    frames = visual_frames(
-        decoded.iter_images(rows.first_frame, rows.last_frame + 1),
-        K,
-        arrays.T_world_camera[span],
-        arrays.landmarks_world[span],
-        rows.T_world_ref @ rows.T_ref_ee,
-        rows.hand_valid,
-        rows.grasp,
-        rows.grasp_closed,
-        T_world_objects[:, :, None, :3, 3],  # the object centres as keypoints
-        params,
-        inpainter,
-    )
+    frames = episode_visual_frames(decoded, rows, sweep, VisualParams())
     folder = out or Path.cwd()
     name = f"{dataset_id}_episode_{episode}"
     mp4, rrd = folder / f"{name}.mp4", folder / f"{name}.rrd"

@@ -14,6 +14,7 @@ from __future__ import annotations
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -22,8 +23,19 @@ from pydantic import BaseModel, Field
 from schemas.constants import INDEX_MCP, NUM_HAND_LANDMARKS, THUMB_MCP, WRIST
 from schemas.errors import StageError
 from schemas.geometry import invert_T, transform_points
-from tasks.perception.inpaint import BackgroundPlate, CameraView, Inpainter, InpaintParams
+from tasks.perception.inpaint import (
+    BackgroundPlate,
+    CameraView,
+    Inpainter,
+    InpaintParams,
+    horizontal_plane,
+    make_inpainter,
+)
 from tasks.render import RenderParams, project_points, render_observation
+
+if TYPE_CHECKING:
+    from tasks.dataset import EpisodeRows
+    from tasks.decode import DecodedRecording
 
 # Sub-pixel precision of cv2 drawing: coordinates are fixed point with this many fraction bits.
 _SHIFT = 4
@@ -361,6 +373,46 @@ def visual_frames(
             params.render,
         )
         yield VisualFrame(image, mask, inpainted, rendered)
+
+
+def episode_visual_frames(
+    decoded: DecodedRecording,
+    rows: EpisodeRows,
+    sweep: np.ndarray,
+    params: VisualParams,
+) -> Iterator[VisualFrame]:
+    """The visual stage of one episode from its decode artefact and rows (what the dataset's
+    image column and `humanego preview --dataset` both show). `sweep`: frame indices of the
+    scene sweep before the recording's first manipulation (`tasks.objects.select_sweep_frames`).
+
+    Object keypoints drawn are the latched object centres; the table plane lies under them.
+    """
+    arrays, K = decoded.arrays, decoded.camera.K
+    plates = background_plates(
+        decoded.iter_images_at(sweep),
+        K,
+        arrays.T_world_camera[sweep],
+        arrays.landmarks_world[sweep],
+        params,
+    )
+    T_world_objects = rows.T_world_ref @ rows.T_ref_objects  # (n, M, 4, 4)
+    # Object centres sit a centimetre or two above the table; for a head that stands still
+    # while manipulating, that height error moves the warped plate by well under a pixel.
+    plane = horizontal_plane(T_world_objects[:, :, :3, 3])
+    span = slice(rows.first_frame, rows.last_frame + 1)
+    return visual_frames(
+        decoded.iter_images(rows.first_frame, rows.last_frame + 1),
+        K,
+        arrays.T_world_camera[span],
+        arrays.landmarks_world[span],
+        rows.T_world_ref @ rows.T_ref_ee,
+        rows.hand_valid,
+        rows.grasp,
+        rows.grasp_closed,
+        T_world_objects[:, :, None, :3, 3],
+        params,
+        make_inpainter(params.inpaint, plates, plane),  # one per episode: its memory
+    )
 
 
 def mask_overlay(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
