@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -42,6 +43,7 @@ from tasks.decode import (
 from tasks.recordings import open_recording
 from tasks.retarget import RetargetParams, RetargetResult
 from tests.fixtures.recordings import DEVICE_CALIBRATION, RECORDING_VRS_TIMESTAMPS_NS
+from tests.fixtures.synthetic import FAST_PARAMS, SYNTHETIC_SEED
 
 
 def _rgb_calibration(size: int) -> calibration.CameraCalibration:
@@ -306,11 +308,21 @@ def test_a_killed_run_resumes_from_the_finished_artefacts(
     assert summary.failures[recording_id].startswith("phases:")  # got past decode
 
 
+@pytest.fixture(scope="session")
+def minute_long_upload(synthetic_uploads) -> Path:
+    """A Serve Bread demonstration of about 60 s: the default script with a 40 s final hold."""
+    demo = FAST_PARAMS.demo
+    timeline = demo.timeline.model_copy(update={"hold_s": (40.0, 41.0)})
+    params = FAST_PARAMS.model_copy(update={"demo": demo.model_copy(update={"timeline": timeline})})
+    return synthetic_uploads(1, seed=SYNTHETIC_SEED, params=params)[0]
+
+
 @pytest.mark.slow
 def test_flow_second_run_is_all_cache_hits_and_a_retarget_change_reruns_only_later_stages(
-    prefect_harness, data_settings, synthetic_upload, frames_upload
+    prefect_harness, data_settings, minute_long_upload, frames_upload
 ):
-    good = _register(data_settings, synthetic_upload)
+    assert open_recording(minute_long_upload).metadata.duration_s > 55
+    good = _register(data_settings, minute_long_upload)
     bad = _register(data_settings, frames_upload)
 
     start = time.perf_counter()
@@ -326,23 +338,24 @@ def test_flow_second_run_is_all_cache_hits_and_a_retarget_change_reruns_only_lat
     second = preprocess(task="serve_bread", return_state=True)
     second_s = time.perf_counter() - start
     assert second.result().dataset_id == summary.dataset_id
-    states = _task_states(second, expected_runs=11)
+    states = _task_states(second, expected_runs=13)
     # Everything that completed before is a cache hit; only the failing recording's phases
     # run again (failures are not cached) and its later stages wait for it.
     assert not any("Completed" in runs for runs in states.values()), states
-    for stage in ("decode", "phases", "retarget", "objects", "rows", "dataset"):
+    for stage in ("decode", "phases", "retarget", "objects", "rows", "visual", "dataset"):
         assert "Cached" in states[stage], (stage, states[stage])
     assert states["phases"].count("Failed") == 1
     assert second_s < 0.05 * first_s, (first_s, second_s)
 
     changed = PreprocessParams(retarget=RetargetParams(d_max_m=0.09))
     third = preprocess(task="serve_bread", params=changed, return_state=True)
-    states = _task_states(third, expected_runs=11)
+    states = _task_states(third, expected_runs=13)
     assert set(states["decode"]) == {"Cached"}
     assert states["phases"] == ["Cached", "Failed"] or states["phases"] == ["Failed", "Cached"]
     assert states["objects"].count("Cached") == 1 and "Completed" not in states["objects"]
     assert set(states["retarget"]) == {"Completed"}
-    assert states["rows"].count("Completed") == 1 and states["dataset"] == ["Completed"]
+    assert states["rows"].count("Completed") == 1 and states["visual"].count("Completed") == 1
+    assert states["dataset"] == ["Completed"]
     assert third.result().dataset_id != summary.dataset_id
     registry = Registry.from_settings(data_settings)
     assert len(registered_datasets(registry, task="serve_bread")) == 2
