@@ -74,8 +74,9 @@ SKELETON_BONES: tuple[tuple[int, int, float], ...] = (
     (14, 17, 0.012),
     (6, 8, 0.012),
 )
-FOREARM_RADIUS = (0.025, 0.038)  # at the wrist, at the elbow
+FOREARM_RADIUS = (0.026, 0.036)  # the forearm tapers: wrist half, elbow half
 UPPER_ARM_RADIUS = 0.045
+ARM_SEGMENTS = 3  # forearm (two tapering capsules) and upper arm
 SKIN_RGBA = (0.87, 0.66, 0.55, 1.0)
 
 
@@ -187,7 +188,7 @@ def add_hand_bodies(spec: mujoco.MjSpec, side: str, group: int = 2) -> None:
     Geoms are named `hand_<side>_*`, live in geom group `group` (so renders can hide them) and
     have no collisions: the human is kinematic.
     """
-    for k in range(len(SKELETON_BONES) + 2):
+    for k in range(len(SKELETON_BONES) + ARM_SEGMENTS):
         body = spec.worldbody.add_body(name=f"hand_{side}_bone_{k}", mocap=True)
         body.add_geom(
             name=f"hand_{side}_geom_{k}",
@@ -230,7 +231,10 @@ def pose_hand_bodies(
 ) -> None:
     """Place one hand's capsules on its landmarks and its arm's elbow and shoulder."""
     segments = [(landmarks_world_[i], landmarks_world_[j], r) for i, j, r in SKELETON_BONES]
-    segments.append((landmarks_world_[WRIST], elbow_world, FOREARM_RADIUS[1]))
+    wrist = landmarks_world_[WRIST]
+    mid = 0.5 * (wrist + elbow_world)
+    segments.append((wrist, mid, FOREARM_RADIUS[0]))
+    segments.append((mid, elbow_world, FOREARM_RADIUS[1]))
     segments.append((elbow_world, shoulder_world, UPPER_ARM_RADIUS))
     for k, (a, b, radius) in enumerate(segments):
         mocap = model.body(f"hand_{side}_bone_{k}").mocapid[0]

@@ -49,6 +49,8 @@ class SceneCondition(BaseModel):
     light_azimuth_deg: float = 30.0
     distractors: int = 0  # small clutter objects in colours outside every detector hint
     camera_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # robot camera viewpoint shift
+    # A novel object instance (section 4.3): the anchor object's sampled size scaled per axis.
+    anchor_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
 
 
 class ObjectLayout(BaseModel):
@@ -111,8 +113,9 @@ def sample_serve_bread(
 ) -> SceneLayout:
     """A croissant right of a dinner plate at independent depths (appendix D.2)."""
     p = params or ServeBreadRandomisation()
+    cond = condition or SceneCondition()
     table_h = _uniform(rng, p.table_height_m)
-    size = tuple(_uniform(rng, b) for b in p.croissant_size_m)
+    size = tuple(_uniform(rng, b) * k for b, k in zip(p.croissant_size_m, cond.anchor_scale, strict=True))
     plate_d = _uniform(rng, p.plate_diameter_m)
     gap = _uniform(rng, p.lateral_gap_m)
     yaw = np.deg2rad(_uniform(rng, p.croissant_yaw_deg))
@@ -135,7 +138,6 @@ def sample_serve_bread(
         T_world_object=_pose(cx + centre_dx / 2, depth_bread, table_h + size[2] / 2, yaw),
         size_m=size,
     )
-    cond = condition or SceneCondition()
     distractors = [
         (float(rng.uniform(-0.6, 0.6)), float(rng.uniform(0.55, 0.8)))
         for _ in range(cond.distractors)
