@@ -6,6 +6,7 @@ without Prefect (a worker process or a test starts in a second instead of severa
 
 from __future__ import annotations
 
+from contextlib import closing
 from pathlib import Path
 
 from prefect import flow, get_run_logger, task, unmapped
@@ -41,19 +42,20 @@ def ingest_upload_task(upload: Upload, settings: Settings, registry: Registry) -
 @flow(name="ingest", task_runner=ThreadPoolTaskRunner(max_workers=get_settings().ingest_workers))
 def ingest(inbox: str | None = None) -> IngestSummary:
     """Validate, store and register every complete upload in `inbox` (default: the settings')."""
-    settings = Settings(inbox=Path(inbox)) if inbox else get_settings()
+    settings = get_settings()
+    if inbox:
+        settings = settings.model_copy(update={"inbox": Path(inbox)})
     logger = get_run_logger()
-    registry = Registry.from_settings(settings)
-    if recovered := reconcile(settings, registry):
-        logger.warning("registered %d upload(s) that an interrupted ingest had stored", recovered)
-    settings.inbox_dir.mkdir(parents=True, exist_ok=True)  # where users drop their uploads
-    uploads = discover_uploads(settings.inbox_dir, settings.path(STAGING))
-    ready = [u for u in uploads if is_complete(u, settings.upload_quiet_s)]
-    futures = ingest_upload_task.map(
-        ready, settings=unmapped(settings), registry=unmapped(registry)
-    )
-    summary = IngestSummary.of(futures.result(), waiting=len(uploads) - len(ready))
-    registry.close()
+    with closing(Registry.from_settings(settings)) as registry:
+        if recovered := reconcile(settings, registry):
+            logger.warning("registered %d upload(s) an interrupted ingest had stored", recovered)
+        settings.inbox_dir.mkdir(parents=True, exist_ok=True)  # where users drop their uploads
+        uploads = discover_uploads(settings.inbox_dir, settings.path(STAGING))
+        ready = [u for u in uploads if is_complete(u, settings.upload_quiet_s)]
+        futures = ingest_upload_task.map(
+            ready, settings=unmapped(settings), registry=unmapped(registry)
+        )
+        summary = IngestSummary.of(futures.result(), waiting=len(uploads) - len(ready))
     logger.info(
         "accepted %d, rejected %d, duplicates %d, skipped %d (%d not complete yet)",
         summary.accepted,
