@@ -1,8 +1,12 @@
 """The `humanego` console command: imports each area's subcommands onto one Typer app."""
 
-import flows.cli_ingest  # noqa: F401
-import flows.cli_preprocess  # noqa: F401
-import flows.cli_synth  # noqa: F401
+import flows.cli_bench
+import flows.cli_evaluate
+import flows.cli_ingest
+import flows.cli_preprocess
+import flows.cli_serve
+import flows.cli_synth
+import flows.cli_train  # noqa: F401
 from flows.cli_app import app
 
 # Each module registers its subcommands on `app` when imported.
