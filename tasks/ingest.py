@@ -110,7 +110,7 @@ def uploads_in(folder: Path, task: str, home: Path | None = None) -> list[Upload
     found: dict[str, Upload] = {}
     for entry in sorted(folder.iterdir()):
         name = entry.name
-        if name.startswith(".") or name.endswith((".done", ".lock")):
+        if name.startswith(".") or name.endswith(".done"):
             continue
         is_dir = entry.is_dir() and not entry.is_symlink()
         if name.endswith(".vrs") and not is_dir:
