@@ -75,14 +75,19 @@ def main() -> None:
 
     seed, duration_s = _seed_near(20.0)
     with tempfile.TemporaryDirectory() as tmp:
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         upload = generate_episode("serve_bread", seed, Path(tmp) / "episode")
         wall_s = time.perf_counter() - start
+        cpu_s = time.process_time() - cpu_start  # all threads of this process
         render_ms, encode_ms = _part_costs(upload)
     frame_ms = 1e3 / 30
     print(f"episode: seed {seed}, {duration_s:.1f} s of 30 fps video at 704x704")
     print(f"generation: {wall_s:.1f} s wall = {wall_s / duration_s:.2f} x real time "
           f"({duration_s / wall_s:.2f}x faster than real time)")  # fmt: skip
+    # On a busy shared machine the wall time mostly measures the other processes; the CPU
+    # time says what two idle cores would need: at most cpu_s, at least cpu_s / 2.
+    print(f"cpu time: {cpu_s:.1f} s = {cpu_s / duration_s:.2f} core-seconds per video second "
+          f"(wall on 2 idle cores: {cpu_s / 2:.1f} to {cpu_s:.1f} s)")  # fmt: skip
     print(f"per frame: render+warp {render_ms:.1f} ms, encode {encode_ms:.1f} ms, "
           f"real-time budget {frame_ms:.1f} ms (render and encode run in two threads)")  # fmt: skip
     print(f"cpu count: {os.cpu_count()}, load average: {os.getloadavg()[0]:.1f}")
