@@ -102,3 +102,88 @@ class Dataset(Base):
             "recording_ids": list(self.recording_ids),
             "created_at": self.created_at.isoformat(),
         }
+
+
+class TrainingRun(Base):
+    """One policy training run: its config, dataset, code version, metrics and checkpoint."""
+
+    __tablename__ = "training_runs"
+    __table_args__ = (
+        CheckConstraint(
+            "status IN ('running', 'completed', 'failed')", name="ck_training_runs_status"
+        ),
+    )
+
+    id: Mapped[str] = mapped_column(String(64), primary_key=True)
+    dataset_id: Mapped[str] = mapped_column(String(128), index=True)
+    profile: Mapped[str] = mapped_column(String(64))
+    status: Mapped[str] = mapped_column(String(16), index=True)
+    config: Mapped[dict] = mapped_column(JSON)  # the full resolved PolicyConfig
+    code_version: Mapped[str] = mapped_column(String(128))
+    metrics: Mapped[list[dict]] = mapped_column(JSON)  # one row per checkpoint (epoch)
+    run_dir: Mapped[str] = mapped_column(Text)
+    checkpoint: Mapped[str | None] = mapped_column(Text)
+    error: Mapped[str | None] = mapped_column(Text)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utc_now)
+    updated_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utc_now)
+
+    def as_row(self) -> dict[str, object]:
+        """The `humanego runs` columns (metrics: the latest checkpoint's) plus provenance."""
+        return {
+            "id": self.id,
+            "dataset_id": self.dataset_id,
+            "status": self.status,
+            "metrics": self.metrics[-1] if self.metrics else None,
+            "checkpoint": self.checkpoint,
+            "profile": self.profile,
+            "code_version": self.code_version,
+            "metrics_per_epoch": list(self.metrics),
+            "config": self.config,
+            "error": self.error,
+            "created_at": self.created_at.isoformat(),
+            "updated_at": self.updated_at.isoformat(),
+        }
+
+
+class Evaluation(Base):
+    """One evaluation of a policy on the simulated robot: N seeded trials of one task and
+    condition, each trial's outcome and failure mode, and the aggregate (DESIGN.md 4.6)."""
+
+    __tablename__ = "evaluations"
+
+    id: Mapped[str] = mapped_column(String(64), primary_key=True)
+    run_id: Mapped[str] = mapped_column(String(64), index=True)  # a training run, or "oracle"
+    policy: Mapped[str] = mapped_column(String(32))  # "trained" | "oracle"
+    task: Mapped[str] = mapped_column(String(128), index=True)
+    condition: Mapped[str] = mapped_column(String(64))
+    seeds: Mapped[list[int]] = mapped_column(JSON)
+    # One object per trial: seed, success, failure_mode, duration_s, mp4, mcap.
+    trials_detail: Mapped[list[dict]] = mapped_column(JSON)
+    trials: Mapped[int]
+    successes: Mapped[int]
+    success_rate: Mapped[float]
+    ci_low: Mapped[float]  # 95% Wilson interval
+    ci_high: Mapped[float]
+    failures: Mapped[dict[str, int]] = mapped_column(JSON)  # failure mode -> count
+    out_dir: Mapped[str] = mapped_column(Text)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utc_now)
+
+    def as_row(self) -> dict[str, object]:
+        """The `humanego evals` columns plus the interval, breakdown and per-trial results."""
+        return {
+            "id": self.id,
+            "run_id": self.run_id,
+            "task": self.task,
+            "condition": self.condition,
+            "trials": self.trials,
+            "successes": self.successes,
+            "success_rate": self.success_rate,
+            "ci_low": self.ci_low,
+            "ci_high": self.ci_high,
+            "failures": dict(self.failures),
+            "policy": self.policy,
+            "seeds": list(self.seeds),
+            "trials_detail": list(self.trials_detail),
+            "out_dir": self.out_dir,
+            "created_at": self.created_at.isoformat(),
+        }
