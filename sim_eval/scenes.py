@@ -115,7 +115,9 @@ def sample_serve_bread(
     p = params or ServeBreadRandomisation()
     cond = condition or SceneCondition()
     table_h = _uniform(rng, p.table_height_m)
-    size = tuple(_uniform(rng, b) * k for b, k in zip(p.croissant_size_m, cond.anchor_scale, strict=True))
+    size = tuple(
+        _uniform(rng, b) * k for b, k in zip(p.croissant_size_m, cond.anchor_scale, strict=True)
+    )
     plate_d = _uniform(rng, p.plate_diameter_m)
     gap = _uniform(rng, p.lateral_gap_m)
     yaw = np.deg2rad(_uniform(rng, p.croissant_yaw_deg))

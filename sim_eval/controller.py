@@ -1,0 +1,143 @@
+"""Action chunk -> per-cycle end-effector targets (appendix G.3, "Action chunking and control").
+
+The policy re-plans every control cycle (10 Hz of simulated time; 20 Euler steps inside
+`Policy.plan`) and returns K = 50 steps sampled at the dataset rate. How the paper's
+constants apply here, precisely:
+- **Look-ahead offset 25 and stride 2**: a chunk becomes the waypoints
+  `W[j] = chunk[25 + 2 j]`, j = 0..12 (13 waypoints, the chunk's second half sub-sampled by 2).
+  Querying from step 25 rather than 0 masks the planning and tracking latency; one waypoint is
+  executed per cycle, so the executed trajectory advances 2 chunk steps per cycle.
+- **History of one prediction and the trajectory-overlap blend (smoothing 12)**: the
+  controller keeps the previous blended waypoints, advanced by the one it executed. On the
+  overlap with the new waypoints, the new plan's weight ramps linearly, `b_j = min(1, (j + 1) /
+  12)`: the executed point moves smoothly from the old plan to the new instead of jumping
+  between consecutive chunks. Positions blend linearly, rotations by SLERP.
+- **EMA 0.5 on positions, SLERP 0.5 on rotations** between the previous target and the executed
+  waypoint.
+- **Safety cage**: each cycle's target moves at most 0.08 m and 0.02 rad from the previous one.
+- **Grasp**: an arm closes when *any* step of the current chunk has a grasp value above 0.6
+  (any-over-horizon rule); with `grasp_latch` it then stays closed for the episode (off by
+  default: Serve Bread must release the bread).
+Targets are in REF (the static camera frame); an absent hand's arm is left to hold its home pose.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from pydantic import BaseModel, Field
+from scipy.spatial.transform import Rotation
+
+from schemas.constants import CHUNK_SIZE
+from schemas.geometry import make_T
+
+
+class ControllerParams(BaseModel):
+    """Appendix G.3 / I (Inference) values."""
+
+    control_hz: float = Field(10.0, gt=0)
+    stride: int = Field(2, ge=1)
+    look_ahead: int = Field(25, ge=0)
+    chunk_size: int = Field(CHUNK_SIZE, ge=1)
+    grasp_threshold: float = 0.6
+    grasp_latch: bool = False
+    ema_alpha: float = Field(0.5, gt=0, le=1)
+    overlap_smoothing: float = Field(12.0, gt=0)
+    max_step_m: float = Field(0.08, gt=0)
+    max_step_rad: float = Field(0.02, gt=0)
+
+
+@dataclass
+class ControlTargets:
+    T_ref_ee: np.ndarray  # (2, 4, 4) per-arm EE targets in REF
+    closed: np.ndarray  # (2,) gripper commands
+    active: np.ndarray  # (2,) arms the policy drives (others hold home)
+    caged: np.ndarray  # (2,) whether the safety cage clamped this cycle's step
+
+
+class Chunk(Protocol):
+    """What the controller reads of `tasks.policy.inference.ActionChunk` (and the oracle's)."""
+
+    positions: np.ndarray  # (K, 2, 3) metres in REF, left hand first
+    rotations: np.ndarray  # (K, 2, 3, 3)
+    grasp: np.ndarray  # (K, 2) grasp value, 1 = closed
+    hand_mask: np.ndarray  # (2,) hands the policy drives
+
+
+def _slerp(R_a: np.ndarray, R_b: np.ndarray, t: np.ndarray | float) -> np.ndarray:
+    """Rotations from R_a (..., 3, 3) towards R_b by fractions t (broadcast)."""
+    delta = Rotation.from_matrix(np.einsum("...ji,...jk->...ik", R_a, R_b)).as_rotvec()
+    t = np.asarray(t, dtype=np.float64)
+    step = Rotation.from_rotvec(delta * t[..., None]).as_matrix()
+    return np.einsum("...ij,...jk->...ik", R_a, step)
+
+
+def waypoint_indices(params: ControllerParams) -> np.ndarray:
+    """Chunk steps executed, one per cycle: look_ahead, look_ahead + stride, ... < K."""
+    start = min(params.look_ahead, params.chunk_size - 1)
+    return np.arange(start, params.chunk_size, params.stride)
+
+
+class ChunkController:
+    """Stateful per-episode controller; `reset` with the current EE poses, `update` per plan."""
+
+    def __init__(self, params: ControllerParams | None = None) -> None:
+        self.params = params or ControllerParams()
+        self._index = waypoint_indices(self.params)
+
+    def reset(self, T_ref_ee: np.ndarray) -> None:
+        self.target_p = np.asarray(T_ref_ee, dtype=np.float64)[:, :3, 3].copy()  # (2, 3)
+        self.target_R = np.asarray(T_ref_ee, dtype=np.float64)[:, :3, :3].copy()  # (2, 3, 3)
+        self._traj_p: np.ndarray | None = None  # (J, 2, 3) blended waypoints
+        self._traj_R: np.ndarray | None = None
+        self._latched = np.zeros(2, dtype=bool)
+
+    def _blend(self, new_p: np.ndarray, new_R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Blend the new waypoints (J, 2, ...) with the remaining old ones on their overlap."""
+        if self._traj_p is None or len(self._traj_p) <= 1:
+            return new_p, new_R
+        old_p, old_R = self._traj_p[1:], self._traj_R[1:]  # the executed waypoint is dropped
+        n = min(len(old_p), len(new_p))
+        b = np.minimum(1.0, (np.arange(n) + 1) / self.params.overlap_smoothing)
+        p, R = new_p.copy(), new_R.copy()
+        p[:n] = (1 - b[:, None, None]) * old_p[:n] + b[:, None, None] * new_p[:n]
+        R[:n] = _slerp(old_R[:n], new_R[:n], np.broadcast_to(b[:, None], (n, 2)))
+        return p, R
+
+    def update(self, chunk: Chunk) -> ControlTargets:
+        """One cycle's targets from the latest plan."""
+        p = self.params
+        new_p = np.asarray(chunk.positions, dtype=np.float64)[self._index]
+        new_R = np.asarray(chunk.rotations, dtype=np.float64)[self._index]
+        grasp, hand_mask = chunk.grasp, chunk.hand_mask
+        traj_p, traj_R = self._blend(new_p, new_R)
+        self._traj_p, self._traj_R = traj_p, traj_R
+        want_p = p.ema_alpha * traj_p[0] + (1 - p.ema_alpha) * self.target_p
+        want_R = _slerp(self.target_R, traj_R[0], p.ema_alpha)
+        # Safety cage against the previous target.
+        step = want_p - self.target_p
+        dist = np.linalg.norm(step, axis=-1)
+        scale_p = np.minimum(1.0, p.max_step_m / np.maximum(dist, 1e-12))
+        angle = np.linalg.norm(
+            Rotation.from_matrix(np.einsum("hji,hjk->hik", self.target_R, want_R)).as_rotvec(),
+            axis=-1,
+        )
+        scale_R = np.minimum(1.0, p.max_step_rad / np.maximum(angle, 1e-12))
+        active = np.asarray(hand_mask, dtype=bool)
+        self.target_p = np.where(
+            active[:, None], self.target_p + step * scale_p[:, None], self.target_p
+        )
+        caged_R = _slerp(self.target_R, want_R, scale_R)
+        self.target_R = np.where(active[:, None, None], caged_R, self.target_R)
+        closed = np.any(np.asarray(grasp) > p.grasp_threshold, axis=0) & active
+        if p.grasp_latch:
+            self._latched |= closed
+            closed = closed | self._latched
+        return ControlTargets(
+            T_ref_ee=make_T(self.target_R, self.target_p),
+            closed=closed,
+            active=active,
+            caged=active & ((scale_p < 1.0) | (scale_R < 1.0)),
+        )

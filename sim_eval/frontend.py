@@ -1,0 +1,249 @@
+"""The robot-side frontend (paper section 3.5, appendix G.1): camera frames + forward kinematics
+-> the policy's two inputs, the embodiment-agnostic image and the ICT tokens, in REF = the
+static camera frame.
+
+Once per episode (`RobotFrontend.start`): detect and segment each task object through the
+perception protocols (`tasks.perception`), and lift it by depth back-projection (the training
+frontend's triangulation replaced): the centroid of the back-projected mask points is the
+position, their principal axes (`PrincipalAxesOrientation`, gravity-aligned) the orientation,
+and contour keypoints (`tasks.objects.contour_keypoints`, as the sweep samples them) lifted the
+same way are the keypoints drawn. In simulation the detector and segmenter are
+`OracleSegmentationDetector`, an ORACLE that reads the simulator's segmentation render instead
+of looking at pixels; a neural backend (Grounding DINO + SAM2) fits the same protocols.
+
+Every cycle (`RobotFrontend.step`): mask the robot arm (the segmentation render of the arm
+geoms, dilated), inpaint it (`tasks.perception.inpaint`, a background plate from the first
+frame), draw the virtual gripper and the object keypoints (`tasks.render.render_observation`,
+the renderer of the training images), and build the tokens with `tasks.tokens.build_tokens`
+from FK, the gripper state and the latched object poses (`tasks.latching.Latch`, the one
+latching rule, with the end effector in place of the hand).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, Field
+
+from schemas.constants import HANDS, LEFT, NUM_TRACE_KEYPOINTS, RIGHT
+from schemas.errors import StageError
+from schemas.geometry import invert_T, make_T, transform_points
+from schemas.task_specs import AppearanceHint, TaskSpec
+from tasks.latching import Latch, LatchParams
+from tasks.objects import contour_keypoints
+from tasks.perception import Detection, Detector, OrientationEstimator, Segmenter
+from tasks.perception.inpaint import (
+    BackgroundPlate,
+    CameraView,
+    InpaintParams,
+    horizontal_plane,
+    make_inpainter,
+)
+from tasks.perception.orientation import PrincipalAxesOrientation
+from tasks.render import render_observation
+from tasks.tokens import build_tokens, project_keypoints_2d
+from tasks.visual import VisualParams
+
+
+class OracleSegmentationDetector:
+    """ORACLE detector and segmenter: reads the simulator's segmentation labels, not pixels.
+
+    Implements `tasks.perception.Detector` and `Segmenter`; allowed in simulation only, and
+    named so that no result obtained with it passes for real perception.
+    """
+
+    def __init__(self, labels: np.ndarray, label_of_prompt: dict[str, int]) -> None:
+        self.labels = labels  # (H, W) uint8 segmentation of the frame being perceived
+        self.label_of_prompt = label_of_prompt
+
+    def detect(self, image: np.ndarray, prompt: str, hint: AppearanceHint) -> list[Detection]:
+        mask = self.labels == self.label_of_prompt[prompt]
+        if not mask.any():
+            return []
+        rows, cols = np.nonzero(mask)
+        return [Detection((cols.min(), rows.min(), cols.max() + 1, rows.max() + 1), 1.0)]
+
+    def segment(self, image: np.ndarray, box_xyxy: tuple[float, float, float, float]) -> np.ndarray:
+        x0, y0, x1, y1 = (round(v) for v in box_xyxy)
+        inside = np.zeros(self.labels.shape, dtype=bool)
+        inside[max(y0, 0) : y1, max(x0, 0) : x1] = True
+        objects = np.array(sorted(self.label_of_prompt.values()))
+        counts = [np.count_nonzero(inside & (self.labels == label)) for label in objects]
+        if max(counts, default=0) == 0:
+            return np.zeros(self.labels.shape, dtype=bool)
+        return inside & (self.labels == objects[int(np.argmax(counts))])  # the box's object
+
+
+class FrontendParams(BaseModel):
+    num_keypoints: int = Field(32, ge=4)  # as the objects stage samples contours
+    arm_dilation_px: int = Field(2, ge=0)
+    # The training images' look (tasks/visual.py): the same renderer and inpainting settings.
+    visual: VisualParams = Field(default_factory=VisualParams)
+    latch: LatchParams = Field(default_factory=LatchParams)
+
+
+@dataclass(frozen=True)
+class LiftedObject:
+    T_cam_obj: np.ndarray  # (4, 4) in REF
+    keypoints_obj: np.ndarray  # (P, 3) in the object frame
+    mask: np.ndarray  # (H, W) bool, the first frame's segmentation
+
+
+@dataclass(frozen=True)
+class FrontendOutput:
+    """The policy inputs of one cycle (`tasks.policy.inference.Observation`'s fields) and what
+    made them, for logs and videos."""
+
+    image: np.ndarray  # (H, W, 3) uint8 policy image
+    ict: np.ndarray  # (MAX_ENTITIES, 29) float32
+    ict_mask: np.ndarray  # (MAX_ENTITIES,)
+    anchor_uv: np.ndarray | None  # (2,) normalised, None when the anchor is not in view
+    arm_mask: np.ndarray  # (H, W) bool
+    T_ref_objects: np.ndarray  # (M, 4, 4) latched object poses in REF
+
+
+def backproject(mask: np.ndarray, depth_m: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(P, 3) camera-frame points of the mask's pixels with a finite, positive depth."""
+    rows, cols = np.nonzero(mask & np.isfinite(depth_m) & (depth_m > 0))
+    z = depth_m[rows, cols]
+    x = (cols - K[0, 2]) * z / K[0, 0]
+    y = (rows - K[1, 2]) * z / K[1, 1]
+    return np.column_stack([x, y, z])
+
+
+def lift_object(
+    image: np.ndarray,
+    mask: np.ndarray,
+    depth_m: np.ndarray,
+    K: np.ndarray,
+    T_world_cam: np.ndarray,
+    orientation: OrientationEstimator,
+    num_keypoints: int,
+) -> LiftedObject:
+    """Depth back-projection of one segmented object: centroid + principal axes + keypoints."""
+    points_cam = backproject(mask, depth_m, K)
+    if len(points_cam) < 3:
+        raise StageError(f"robot frontend: {len(points_cam)} depth points on the object mask")
+    points_world = transform_points(T_world_cam, points_cam)
+    R_world_obj = orientation.estimate(
+        points_world, image=image, mask=mask, K=K, T_world_cam=T_world_cam
+    )
+    T_cam_obj = invert_T(T_world_cam) @ make_T(R_world_obj, points_world.mean(axis=0))
+    uv = np.round(contour_keypoints(mask, num_keypoints)).astype(int)
+    uv[:, 0] = np.clip(uv[:, 0], 0, mask.shape[1] - 1)
+    uv[:, 1] = np.clip(uv[:, 1], 0, mask.shape[0] - 1)
+    keypoint_mask = np.zeros_like(mask)
+    keypoint_mask[uv[:, 1], uv[:, 0]] = True
+    keypoints_cam = backproject(keypoint_mask & mask, depth_m, K)
+    keypoints_obj = transform_points(invert_T(T_cam_obj), keypoints_cam)
+    return LiftedObject(T_cam_obj, keypoints_obj, mask)
+
+
+class RobotFrontend:
+    """Per-episode state: the lifted objects, the latch and the background plate."""
+
+    def __init__(
+        self,
+        task_spec: TaskSpec,
+        K: np.ndarray,
+        T_world_cam: np.ndarray,
+        params: FrontendParams | None = None,
+        orientation: OrientationEstimator | None = None,
+    ) -> None:
+        self.task_spec, self.K, self.T_world_cam = task_spec, K, T_world_cam
+        self.params = params or FrontendParams()
+        self.orientation = orientation or PrincipalAxesOrientation()
+        self.names = [o.name for o in task_spec.objects]
+        self.anchor = self.names.index(task_spec.anchor)
+        self.arm_valid = np.array([hand in task_spec.arms for hand in HANDS])
+
+    def start(
+        self,
+        rgb: np.ndarray,
+        depth_m: np.ndarray,
+        arm_mask: np.ndarray,
+        detector: Detector,
+        segmenter: Segmenter,
+    ) -> list[LiftedObject]:
+        """Once per episode: find, segment and lift every task object; set up latching and
+        the background plate (the first frame without the arm and the movable objects)."""
+        self.objects = []
+        for spec in self.task_spec.objects:
+            detections = detector.detect(rgb, spec.prompt, spec.appearance)
+            if not detections:
+                raise StageError(f"robot frontend: {spec.name!r} ({spec.prompt!r}) not detected")
+            mask = segmenter.segment(rgb, detections[0].box_xyxy)
+            lifted = lift_object(
+                rgb, mask, depth_m, self.K, self.T_world_cam, self.orientation,
+                self.params.num_keypoints,
+            )  # fmt: skip
+            self.objects.append(lifted)
+        T_ref_objects = np.stack([o.T_cam_obj for o in self.objects])
+        self.latch = Latch(T_ref_objects, self.params.latch)
+        self.T_ref_objects = T_ref_objects
+        movable = np.logical_or.reduce([o.mask for o in self.objects]) | arm_mask
+        movable = cv2.dilate(movable.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        view = CameraView(self.K, self.T_world_cam)
+        points_world = np.concatenate(
+            [
+                transform_points(self.T_world_cam, backproject(o.mask, depth_m, self.K))
+                for o in self.objects
+            ]
+        )
+        inpaint: InpaintParams = self.params.visual.inpaint
+        self.inpainter = make_inpainter(
+            inpaint, [BackgroundPlate(rgb.copy(), ~movable, view)], horizontal_plane(points_world)
+        )
+        self.view = view
+        return self.objects
+
+    def arm_mask(self, segmentation: np.ndarray, arm_labels: tuple[int, ...]) -> np.ndarray:
+        """(H, W) bool: the robot arms' pixels in the segmentation render, dilated."""
+        mask = np.isin(segmentation, arm_labels).astype(np.uint8)
+        d = self.params.arm_dilation_px
+        if d:
+            mask = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * d + 1,) * 2))
+        return mask.astype(bool)
+
+    def step(
+        self,
+        rgb: np.ndarray,
+        arm_mask: np.ndarray,
+        T_cam_ee: np.ndarray,
+        gripper_opening: np.ndarray,
+        gripper_closed: np.ndarray,
+    ) -> FrontendOutput:
+        """One cycle's policy inputs from the frame, the arm mask and FK (2, 4, 4) in REF."""
+        valid = self.arm_valid
+        closed = np.asarray(gripper_closed, dtype=bool) & valid
+        T_ref_objects = self.latch.update(T_cam_ee, closed, valid)
+        self.T_ref_objects = T_ref_objects
+        ict, ict_mask = build_tokens(
+            T_cam_ee[None],
+            valid[None],
+            closed[None],
+            T_ref_objects[None],
+            np.ones((1, len(self.objects)), dtype=bool),
+            self.anchor,
+        )
+        keypoints_cam = [
+            transform_points(T, o.keypoints_obj)
+            for T, o in zip(T_ref_objects, self.objects, strict=True)
+        ]
+        inpainted = self.inpainter.inpaint(rgb, arm_mask, self.view)
+        image = render_observation(
+            inpainted, T_cam_ee, valid, gripper_opening, closed, keypoints_cam, self.K,
+            self.params.visual.render,
+        )  # fmt: skip
+        points = np.zeros((1, NUM_TRACE_KEYPOINTS, 3))
+        points[0, 0], points[0, 1] = T_cam_ee[LEFT, :3, 3], T_cam_ee[RIGHT, :3, 3]
+        points[0, 2] = T_ref_objects[self.anchor, :3, 3]
+        height, width = rgb.shape[:2]
+        trace_valid = np.array([[valid[LEFT], valid[RIGHT], True]])
+        uv, uv_mask = project_keypoints_2d(
+            points, trace_valid, self.K, width, height, np.eye(4)[None]
+        )
+        anchor_uv = uv[0, 4:6] if uv_mask[0, 2] else None
+        return FrontendOutput(image, ict[0], ict_mask[0], anchor_uv, arm_mask, T_ref_objects)

@@ -1,0 +1,314 @@
+"""Simulated robot evaluation: scene, camera, IK, controller, frontend, success checks, logs."""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from schemas.geometry import make_T, rotation_angle
+from schemas.task_specs import SERVE_BREAD
+from sim_eval.controller import ChunkController, ControllerParams, waypoint_indices
+from sim_eval.env import RobotEnv
+from sim_eval.evaluate import AgentSpec, EvalParams, run_evaluation, wilson_interval
+from sim_eval.frontend import OracleSegmentationDetector, RobotFrontend
+from sim_eval.ik import ArmIK, ee_pose_world
+from sim_eval.mcap_log import RolloutLog, read_log
+from sim_eval.oracle import ScriptedChunk
+from sim_eval.robot import (
+    SEG_ARM,
+    SEG_FIRST_OBJECT,
+    build_robot_model,
+    vertical_fov_deg,
+)
+from sim_eval.scenes import sample_layout
+from sim_eval.success import ContactSnapshot, ServeBreadCheck
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return build_robot_model(sample_layout("serve_bread", np.random.default_rng(3)))
+
+
+@pytest.fixture(scope="module")
+def env_obs():
+    env = RobotEnv("serve_bread")
+    obs = env.reset(5)
+    yield env, obs
+    env.close()
+
+
+# --- scene and camera ------------------------------------------------------------------------
+
+
+def test_scene_has_two_prefixed_arms_the_static_camera_and_grasp_contacts(robot):
+    model = robot.model
+    for side in ("left", "right"):
+        assert model.actuator(f"{side}_joint_0").id >= 0
+        assert model.site(f"{side}_ee_site").id >= 0
+        assert model.eq_active0.sum() == 2  # each arm's finger coupling came with it
+    assert model.camera("static").id >= 0
+    assert model.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC and model.opt.impratio == 10
+    pads = [
+        g
+        for g in range(model.ngeom)
+        if "carriage" in model.body(model.geom_bodyid[g]).name and model.geom_contype[g]
+    ]
+    assert len(pads) == 12
+    assert all(model.geom_friction[g, 0] == 2.0 and model.geom_condim[g] == 4 for g in pads)
+    base_l, base_r = (robot.arms[s].T_world_base[:3, 3] for s in ("left", "right"))
+    assert base_l[0] < base_r[0] and abs(base_l[1] - base_r[1]) < 1e-9  # side by side
+
+
+def test_d405_horizontal_fov_becomes_the_vertical_fovy(robot):
+    expected = math.degrees(2 * math.atan(math.tan(math.radians(87) / 2) * 240 / 320))
+    assert vertical_fov_deg(87.0, 320, 240) == pytest.approx(expected)
+    assert robot.model.cam_fovy[robot.model.camera("static").id] == pytest.approx(expected)
+    assert robot.model.cam_fovy[robot.model.camera("right_cam").id] == pytest.approx(expected)
+    assert robot.K[0, 0] == pytest.approx(160 / math.tan(math.radians(43.5)))
+
+
+def test_camera_sits_behind_and_above_the_arms_looking_down(robot):
+    eye = robot.T_world_cam[:3, 3]
+    view = robot.T_world_cam[:3, 2]
+    assert eye[1] < robot.arms["right"].T_world_base[1, 3]
+    assert eye[2] > robot.layout.table_height_m + 0.5 and view[2] < -0.5
+
+
+def test_intrinsics_and_pose_project_objects_onto_their_segmentation(env_obs):
+    env, obs = env_obs
+    K, T_cam_world = env.robot.K, np.linalg.inv(env.robot.T_world_cam)
+    for i, name in enumerate(["croissant", "plate"]):
+        p = T_cam_world @ np.append(env.object_poses_world()[name][:3, 3], 1.0)
+        u, v = (K @ p[:3])[:2] / p[2]
+        window = obs.segmentation[int(v) - 2 : int(v) + 3, int(u) - 2 : int(u) + 3]
+        assert (window == SEG_FIRST_OBJECT + i).any()
+
+
+# --- IK and EE frame --------------------------------------------------------------------------
+
+
+def test_ik_reaches_a_reachable_pose_within_a_millimetre(robot):
+    ik = ArmIK(robot, "right")
+    data = mujoco.MjData(robot.model)
+    arm = robot.arms["right"]
+    data.qpos[arm.qpos] = [0.3, 1.2, 1.0, -0.4, 0.2, 0.5]
+    mujoco.mj_kinematics(robot.model, data)
+    target = ee_pose_world(robot, data, arm)
+    result = ik.solve(target, np.array([0.0, 1.0, 1.0, 0.0, 0.0, 0.0]))
+    assert result.converged and result.position_error_m < 1e-3
+    data.qpos[arm.qpos] = result.q
+    mujoco.mj_kinematics(robot.model, data)
+    reached = ee_pose_world(robot, data, arm)
+    assert np.linalg.norm(reached[:3, 3] - target[:3, 3]) < 1e-3
+    assert rotation_angle(reached[:3, :3], target[:3, :3]) < 0.01
+
+
+def test_ee_frame_is_between_the_pads_x_across_the_jaws_y_towards_the_fingers(robot):
+    data = mujoco.MjData(robot.model)
+    arm = robot.arms["right"]
+    data.qpos[arm.qpos] = [0.0, 1.0, 1.0, 0.0, 0.0, 0.0]
+    mujoco.mj_kinematics(robot.model, data)
+    T = ee_pose_world(robot, data, arm)
+    left = data.body("right_carriage_left").xpos
+    right = data.body("right_carriage_right").xpos
+    jaw = (left - right) / np.linalg.norm(left - right)
+    assert abs(jaw @ T[:3, 0]) > 0.999
+    wrist = data.body("right_link_6").xpos
+    assert (T[:3, 3] - wrist) @ T[:3, 1] > 0.1  # fingers ahead of the wrist along y
+    assert np.allclose(np.cross(T[:3, 0], T[:3, 1]), T[:3, 2])
+
+
+# --- controller -------------------------------------------------------------------------------
+
+
+def _chunk(positions, grasp=None, hand_mask=(False, True)):
+    k = len(positions)
+    pos = np.zeros((k, 2, 3))
+    pos[:, 1] = positions
+    rot = np.broadcast_to(np.eye(3), (k, 2, 3, 3)).copy()
+    g = np.zeros((k, 2)) if grasp is None else grasp
+    return ScriptedChunk(pos, rot, g, np.array(hand_mask))
+
+
+def test_waypoints_start_at_the_look_ahead_and_step_by_the_stride():
+    assert waypoint_indices(ControllerParams()).tolist() == list(range(25, 50, 2))
+
+
+def test_first_target_is_the_ema_of_the_look_ahead_step_inside_the_cage():
+    ctl = ChunkController()
+    ctl.reset(np.broadcast_to(np.eye(4), (2, 4, 4)).copy())
+    positions = np.zeros((50, 3))
+    positions[:, 0] = np.arange(50) * 0.001  # step 25 is 2.5 cm ahead
+    out = ctl.update(_chunk(positions))
+    assert out.T_ref_ee[1, 0, 3] == pytest.approx(0.5 * 0.025)
+    assert out.T_ref_ee[0, 0, 3] == 0.0  # the absent arm is not driven
+    assert not out.caged.any()
+
+
+def test_safety_cage_limits_position_and_rotation_steps():
+    ctl = ChunkController()
+    ctl.reset(np.broadcast_to(np.eye(4), (2, 4, 4)).copy())
+    chunk = _chunk(np.full((50, 3), 1.0))
+    chunk.rotations[:, 1] = make_T(
+        np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]), np.zeros(3)
+    )[:3, :3]
+    out = ctl.update(chunk)
+    assert np.linalg.norm(out.T_ref_ee[1, :3, 3]) == pytest.approx(0.08)
+    assert rotation_angle(out.T_ref_ee[1, :3, :3], np.eye(3)) == pytest.approx(0.02)
+    assert out.caged[1]
+
+
+def test_gripper_closes_when_any_step_exceeds_the_threshold_and_the_latch_holds_it():
+    grasp = np.zeros((50, 2))
+    grasp[49, 1] = 0.61
+    ctl = ChunkController()
+    ctl.reset(np.broadcast_to(np.eye(4), (2, 4, 4)).copy())
+    assert ctl.update(_chunk(np.zeros((50, 3)), grasp)).closed.tolist() == [False, True]
+    grasp[49, 1] = 0.59
+    assert not ctl.update(_chunk(np.zeros((50, 3)), grasp)).closed.any()
+    latched = ChunkController(ControllerParams(grasp_latch=True))
+    latched.reset(np.broadcast_to(np.eye(4), (2, 4, 4)).copy())
+    latched.update(_chunk(np.zeros((50, 3)), np.ones((50, 2))))
+    assert latched.update(_chunk(np.zeros((50, 3)))).closed[1]
+
+
+def test_overlap_blend_moves_gradually_from_the_old_plan_to_the_new():
+    ctl = ChunkController(ControllerParams(ema_alpha=1.0))
+    ctl.reset(np.broadcast_to(np.eye(4), (2, 4, 4)).copy())
+    ctl.update(_chunk(np.zeros((50, 3))))
+    out = ctl.update(_chunk(np.full((50, 3), 0.012)))
+    # First overlap waypoint: 1/12 of the new plan, 11/12 of the old one.
+    assert out.T_ref_ee[1, :3, 3] == pytest.approx(np.full(3, 0.001))
+
+
+# --- success check ----------------------------------------------------------------------------
+
+
+def _snap(t, plate=False, table=True, grip=False, lift=0.0, speed=0.0, closed=False):
+    return ContactSnapshot(t, plate, table, grip, lift, speed, closed)
+
+
+def _run(check, snaps):
+    for s in snaps:
+        out = check.update(s)
+        if out is not None:
+            return out
+    return check.finish()
+
+
+def _grasp_and_lift(t0=0.0):
+    return [
+        _snap(t0 + 0.1 * i, table=False, grip=True, lift=0.05, speed=0.1, closed=True)
+        for i in range(5)
+    ]
+
+
+def test_bread_resting_on_the_plate_after_release_is_a_success():
+    snaps = _grasp_and_lift()
+    snaps += [_snap(0.5 + 0.1 * i, plate=True, table=False) for i in range(8)]
+    out = _run(ServeBreadCheck(), snaps)
+    assert out.success and out.failure_mode is None
+
+
+def test_bread_never_lifted_is_never_grasped():
+    snaps = [_snap(0.1 * i, grip=True, lift=0.0, closed=True) for i in range(20)]
+    assert _run(ServeBreadCheck(), snaps).failure_mode == "never_grasped"
+
+
+def test_bread_leaving_a_closed_gripper_is_dropped_in_transport():
+    snaps = _grasp_and_lift()
+    snaps += [_snap(0.5 + 0.1 * i, table=True, closed=True) for i in range(10)]
+    assert _run(ServeBreadCheck(), snaps).failure_mode == "dropped_in_transport"
+
+
+def test_bread_released_onto_the_table_or_the_rim_is_off_plate():
+    snaps = _grasp_and_lift() + [_snap(0.5 + 0.1 * i, table=True) for i in range(10)]
+    assert _run(ServeBreadCheck(), snaps).failure_mode == "off_plate"
+    draped = _grasp_and_lift() + [_snap(0.5 + 0.1 * i, plate=True, table=True) for i in range(10)]
+    assert _run(ServeBreadCheck(), draped).failure_mode == "off_plate"
+
+
+def test_bread_still_carried_at_the_limit_is_a_timeout():
+    assert _run(ServeBreadCheck(), _grasp_and_lift()).failure_mode == "timeout"
+
+
+# --- frontend ---------------------------------------------------------------------------------
+
+
+def test_frontend_lifts_objects_by_depth_and_builds_tokens_and_image(env_obs):
+    env, obs = env_obs
+    robot = env.robot
+    frontend = RobotFrontend(SERVE_BREAD, robot.K, robot.T_world_cam)
+    prompts = {o.prompt: SEG_FIRST_OBJECT + i for i, o in enumerate(SERVE_BREAD.objects)}
+    oracle = OracleSegmentationDetector(obs.segmentation, prompts)
+    arm_mask = frontend.arm_mask(obs.segmentation, tuple(SEG_ARM.values()))
+    objects = frontend.start(obs.rgb, obs.depth_m, arm_mask, oracle, oracle)
+    truth = env.object_poses_world()
+    T_cam_world = np.linalg.inv(robot.T_world_cam)
+    for lifted, name in zip(objects, ["croissant", "plate"], strict=True):
+        true_cam = (T_cam_world @ truth[name])[:3, 3]
+        # Visible-surface bias, and the start pose hides part of the bread behind the arm.
+        assert np.linalg.norm(lifted.T_cam_obj[:3, 3] - true_cam) < 0.04
+        assert len(lifted.keypoints_obj) >= 16
+    out = frontend.step(obs.rgb, arm_mask, obs.T_cam_ee, obs.gripper_opening, obs.gripper_closed)
+    assert out.image.shape == (240, 320, 3) and out.image.dtype == np.uint8
+    assert out.ict_mask[:4].tolist() == [False, True, True, True]  # right arm, bread, plate
+    assert out.anchor_uv is not None and np.all((out.anchor_uv >= 0) & (out.anchor_uv <= 1))
+    assert not np.array_equal(out.image[arm_mask], obs.rgb[arm_mask])  # the arm was inpainted
+
+
+# --- logs and statistics ----------------------------------------------------------------------
+
+
+def test_mcap_log_reads_back_with_the_mcap_reader(tmp_path):
+    path = tmp_path / "trial.mcap"
+    with RolloutLog(path, camera_every=2) as log:
+        for i in range(4):
+            log.cycle(
+                0.1 * i, np.zeros((2, 6)), np.ones(2), np.broadcast_to(np.eye(4), (2, 4, 4)),
+                np.array([False, i > 1]), np.zeros(2, bool), np.zeros((2, 10)),
+                np.zeros((240, 320, 3), np.uint8),
+            )  # fmt: skip
+        log.write("/outcome", 0.4, {"success": True})
+    topics = read_log(path)
+    assert len(topics["/joint_states"]) == 4 and len(topics["/camera/rgb"]) == 2
+    assert topics["/ee_targets"][3][1]["closed"] == [False, True]
+    assert topics["/joint_states"][1][0] == 100_000_000
+    assert topics["/outcome"][0][1] == {"success": True}
+
+
+def test_wilson_interval_matches_the_closed_form():
+    low, high = wilson_interval(38, 40)
+    assert low == pytest.approx(0.8350, abs=1e-3) and high == pytest.approx(0.9862, abs=1e-3)
+    assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == pytest.approx(1.0)
+    assert wilson_interval(20, 40)[0] == pytest.approx(1 - wilson_interval(20, 40)[1])
+
+
+def test_evaluation_rows_round_trip_through_the_registry(sqlite_registry):
+    from storage.evaluations import evaluations, save_evaluation
+    from storage.registry.models import Evaluation
+
+    row = Evaluation(
+        id="eval-1", run_id="oracle", policy="oracle", task="serve_bread", condition="nominal",
+        seeds=[0, 1], trials_detail=[{"seed": 0, "success": True}], trials=2, successes=1,
+        success_rate=0.5, ci_low=0.09, ci_high=0.91, failures={"timeout": 1}, out_dir="/x",
+    )  # fmt: skip
+    save_evaluation(sqlite_registry, row)
+    (back,) = evaluations(sqlite_registry)
+    assert back.as_row()["success_rate"] == 0.5 and back.as_row()["failures"] == {"timeout": 1}
+    assert sqlite_registry.revision() == "0004_evaluations"
+
+
+# --- whole trials (slow) ----------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_oracle_serves_the_bread_through_the_controller(tmp_path):
+    summary = run_evaluation(AgentSpec(kind="oracle"), EvalParams(trials=3), tmp_path)
+    assert summary.successes == 3
+    topics = read_log(tmp_path / "trial-0000.mcap")
+    assert topics["/outcome"][0][1]["success"]
+    assert (tmp_path / "trial-0000.mp4").stat().st_size > 0
