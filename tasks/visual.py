@@ -28,6 +28,7 @@ from tasks.perception.inpaint import (
     CameraView,
     Inpainter,
     InpaintParams,
+    PlateInpainter,
     horizontal_plane,
     make_inpainter,
 )
@@ -349,7 +350,17 @@ def visual_frames(
     T_world_ee (n, 2, 4, 4); ee_valid, grasp, closed (n, 2); keypoints_world (n, M, P, 3)
     per object, NaN-padded (object centres are P = 1).
     """
+    start = np.asarray(keypoints_world[0], dtype=np.float64) if len(keypoints_world) else None
+    forgotten = np.zeros(0 if start is None else len(start), dtype=bool)
     for n, image in enumerate(images):
+        if isinstance(inpainter, PlateInpainter):
+            # An object that has left its place: the plates' and memory's view of that place
+            # is stale (it would come back as a ghost under the hand that carries it).
+            moved = np.linalg.norm(keypoints_world[n] - start, axis=-1)
+            moved = np.where(np.isfinite(moved), moved, 0.0).max(axis=-1, initial=0.0)
+            for m in np.nonzero((moved > params.inpaint.moved_object_after_m) & ~forgotten)[0]:
+                inpainter.forget(start[m], params.inpaint.moved_object_radius_m)
+                forgotten[m] = True
         T_cam_world = invert_T(T_world_cam[n])
         height, width = image.shape[:2]
         mask = hand_arm_mask(

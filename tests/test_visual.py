@@ -163,7 +163,7 @@ def test_plate_inpainting_restores_a_sharp_table_seen_from_another_viewpoint(tab
     np.testing.assert_array_equal(out[~mask], with_arm[~mask])
 
 
-def test_memory_of_earlier_frames_leaves_no_ghost_of_a_moved_object(table_views):
+def test_memory_and_forgetting_leave_no_ghost_of_a_moved_object(table_views):
     view, background = table_views["view"], table_views["background"]
     covering = hand_landmarks_cam(default_hand_pose(0.0), 0.3)
     mask = hand_arm_mask(hands(covering), UP_CAM, K_POLICY, HEIGHT, WIDTH, PARAMS)
@@ -189,8 +189,25 @@ def test_memory_of_earlier_frames_leaves_no_ghost_of_a_moved_object(table_views)
     inpainter.inpaint(earlier, earlier_mask, view)
     remembered = inpainter.inpaint(now, mask, view)
     from_plate_only = PlateInpainter([plate], TABLE, InpaintParams()).inpaint(now, mask, view)
+    ghost_mae = _masked_mae(from_plate_only, background, spot)
     assert _masked_mae(remembered, background, spot) <= 20
-    assert _masked_mae(from_plate_only, background, spot) > 60  # the ghost
+    assert ghost_mae > 60
+
+    # Without the earlier frame, forgetting the object's old place (it was carried off)
+    # leaves the spot to OpenCV: table colours from around it, not the object.
+    ray = np.linalg.inv(K_POLICY) @ [u, v, 1.0]
+    direction = view.T_world_cam[:3, :3] @ ray
+    centre = view.T_world_cam[:3, 3]
+    old_place = centre - centre[2] / direction[2] * direction  # on the table, z = 0
+    forgetful = PlateInpainter([plate], TABLE, InpaintParams())
+    forgetful.forget(old_place[None], InpaintParams().moved_object_radius_m)
+    filled = forgetful.inpaint(now, mask, view).astype(float)
+
+    def redness(image):
+        return float((image[..., 0] - image[..., 1:].mean(axis=-1))[spot].mean())
+
+    assert redness(from_plate_only.astype(float)) > redness(background.astype(float)) + 100
+    assert abs(redness(filled) - redness(background.astype(float))) < 30
 
 
 def test_plate_inpainting_without_plates_falls_back_to_opencv(table_views):

@@ -60,6 +60,10 @@ class InpaintParams(BaseModel):
     # The memory restarts past this camera motion (metres + radians): the head stands still
     # while manipulating (paper E.2), and the plane homography is exact only on the table.
     memory_reset: float = Field(0.15, gt=0)
+    # An object carried off its place leaves stale background this far around its old
+    # keypoints (a croissant or a cup is about 10 cm across); they are forgotten then.
+    moved_object_radius_m: float = Field(0.06, gt=0)
+    moved_object_after_m: float = Field(0.02, gt=0)  # keypoints this far from their start
 
 
 class OpenCVInpainter:
@@ -218,6 +222,26 @@ class PlateInpainter:
         fresh = cv2.warpPerspective(seen.astype(np.uint8), H, size, flags=cv2.INTER_NEAREST) > 0
         np.copyto(memory.image, warped, where=fresh[..., None])
         np.logical_or(memory.valid, fresh, out=memory.valid)
+
+    def forget(self, points_world: np.ndarray, radius_m: float) -> None:
+        """Background seen within `radius_m` of these (P, 3) points is stale (an object stood
+        there and has been carried off): drop it from the memory and the plates."""
+        points = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
+        points = points[np.isfinite(points).all(axis=1)]
+        for source in ([self.memory] if self.memory else []) + self.plates:
+            T_cam_world = invert_T(source.view.T_world_cam)
+            points_cam = points @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+            points_cam = points_cam[points_cam[:, 2] > self.near_m]
+            stale = np.zeros(source.valid.shape, dtype=np.uint8)
+            uv = points_cam @ source.view.K.T
+            for (u, v, w), z in zip(uv, points_cam[:, 2], strict=True):
+                radius_px = source.view.K[0, 0] * radius_m / z
+                centre = (
+                    round(float(np.clip(u / w, -1e4, 1e4))),
+                    round(float(np.clip(v / w, -1e4, 1e4))),
+                )
+                cv2.circle(stale, centre, max(round(radius_px), 1), 1, -1)
+            source.valid[stale > 0] = False
 
     def inpaint(self, image: np.ndarray, mask: np.ndarray, view: CameraView) -> np.ndarray:
         out = image.copy()
