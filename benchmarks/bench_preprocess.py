@@ -3,7 +3,8 @@
 Times each stage's task body (load inputs, compute, write the artefact) on one recording, the
 bare decode of its frames (`Recording.iter_frames`, nothing else) as the baseline (DESIGN.md 8),
 then the whole flow through Prefect twice in a fresh data dir: cold, and unchanged (all cache
-hits). Default input: one synthetic Serve Bread episode, generated first (about 20 s of video).
+hits). Default input: one synthetic Serve Bread episode of about 60 s (the scripted
+demonstration with a 40 s final hold), generated first.
 Run: `.venv/bin/python -m benchmarks.bench_preprocess [RECORDING_PATH]`.
 """
 
@@ -65,9 +66,14 @@ def main(argv: list[str] | None = None) -> None:
     if argv:
         path = Path(argv[0])
     else:
-        from sim_eval.synth import generate_episode
+        from sim_eval.synth import SynthParams, generate_episode
 
-        path = generate_episode("serve_bread", 1, work / "upload")
+        synth = SynthParams()
+        timeline = synth.demo.timeline.model_copy(update={"hold_s": (40.0, 41.0)})
+        demo = synth.demo.model_copy(update={"timeline": timeline})
+        path = generate_episode(
+            "serve_bread", 1, work / "upload", synth.model_copy(update={"demo": demo})
+        )
     recording = open_recording(path)
     minutes = recording.metadata.duration_s / 60.0
     print(
@@ -89,13 +95,13 @@ def main(argv: list[str] | None = None) -> None:
     o, t_objects = _timed(pipeline.objects_task.fn, d, p, object_params)
     row_params = pipeline.RowStageParams(task_spec=spec, rows=params.rows)
     rows, t_rows = _timed(pipeline.rows_task.fn, d, p, r, o, row_params)
-    stage_keys = {"decode": d, "phases": p, "retarget": r, "objects": o, "rows": rows}
+    v, t_visual = _timed(pipeline.visual_task.fn, d, o, rows, params.visual)
+    stage_keys = {"decode": d, "phases": p, "retarget": r, "objects": o, "rows": rows, "visual": v}
     _, t_dataset = _timed(
         pipeline.dataset_task.fn,
         "serve_bread",
-        {rid: rows},
-        {rid: d},
-        stage_keys,
+        {rid: v},
+        {rid: stage_keys},
         params.model_dump(mode="json"),
         params.dataset,
     )
@@ -105,6 +111,7 @@ def main(argv: list[str] | None = None) -> None:
         "retarget": t_retarget,
         "objects (sweep, triangulate)": t_objects,
         "rows (latch, tokens)": t_rows,
+        "visual (inpaint, render)": t_visual,
         "dataset (Parquet, stats)": t_dataset,
     }
     for name, seconds in times.items():

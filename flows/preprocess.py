@@ -59,12 +59,12 @@ class PreprocessParams(BaseModel, frozen=True):
 
 class PreprocessSummary(BaseModel):
     task: str
-    dataset_id: str | None
-    dataset_path: str | None
-    episodes: int
-    frames: int
-    recordings: list[str]  # the recordings in the dataset
-    failures: dict[str, str]  # recording id -> reason it was left out
+    dataset_id: str | None = None  # None when every recording failed
+    dataset_path: str | None = None
+    episodes: int = 0
+    frames: int = 0
+    recordings: list[str] = []  # the recordings in the dataset
+    failures: dict[str, str] = {}  # recording id -> reason it was left out
 
 
 def select_recordings(
@@ -87,8 +87,25 @@ def select_recordings(
     return task, rows
 
 
-def _reason(futures: list[PrefectFuture]) -> str | None:
-    """The first stage failure of a recording's chain, or None when all completed."""
+def submit_stages(
+    recording: Recording, params: PreprocessParams, store: ArtefactStore
+) -> list[PrefectFuture]:
+    """One recording's stage tasks, in STAGES order, each fed its inputs' futures."""
+    spec = get_task_spec(recording.task)
+    decode, phases, retarget, objects, rows, visual = (
+        store.bind(t)
+        for t in (decode_task, phases_task, retarget_task, objects_task, rows_task, visual_task)
+    )
+    d = decode.submit(recording.id, recording.raw_path, params.decode)
+    p = phases.submit(d, params.phases)
+    r = retarget.submit(d, params.retarget)
+    o = objects.submit(d, p, ObjectStageParams(task_spec=spec, objects=params.objects))
+    w = rows.submit(d, p, r, o, RowStageParams(task_spec=spec, rows=params.rows))
+    return [d, p, r, o, w, visual.submit(d, o, w, params.visual)]
+
+
+def stage_keys_or_reason(futures: list[PrefectFuture]) -> dict[str, str] | str:
+    """Every stage's artefact key, or the first failing stage's reason (bad input only)."""
     for future in futures:
         future.wait()
         if future.state.is_failed() or future.state.is_crashed():
@@ -96,9 +113,9 @@ def _reason(futures: list[PrefectFuture]) -> str | None:
             if isinstance(error, HumanEgoError):
                 return str(error)
             if isinstance(error, BaseException):
-                raise error
+                raise error  # a bug, not bad input
             return future.state.message or "failed"
-    return None
+    return {stage.name: f.result() for stage, f in zip(STAGES, futures, strict=True)}
 
 
 @flow(name="preprocess", task_runner=ThreadPoolTaskRunner(max_workers=MAX_WORKERS))
@@ -111,73 +128,49 @@ def preprocess(
     logger = get_run_logger()
     params = params or PreprocessParams()
     settings = get_settings()
+    store = ArtefactStore.from_settings(settings)
     registry = Registry.from_settings(settings)
     try:
         task_name, recordings = select_recordings(registry, task, recording_id)
-        spec = get_task_spec(task_name)
-        store = ArtefactStore.from_settings(settings)
-        decode, phases, retarget = (
-            store.bind(t) for t in (decode_task, phases_task, retarget_task)
-        )
-        objects, rows, visual = (store.bind(t) for t in (objects_task, rows_task, visual_task))
-        object_params = ObjectStageParams(task_spec=spec, objects=params.objects)
-        row_params = RowStageParams(task_spec=spec, rows=params.rows)
-
-        chains: dict[str, list[PrefectFuture]] = {}
-        for recording in recordings:
-            d = decode.submit(recording.id, recording.raw_path, params.decode)
-            p = phases.submit(d, params.phases)
-            r = retarget.submit(d, params.retarget)
-            o = objects.submit(d, p, object_params)
-            w = rows.submit(d, p, r, o, row_params)
-            chains[recording.id] = [d, p, r, o, w, visual.submit(d, o, w, params.visual)]
-
-        failures: dict[str, str] = {}
+        chains = {rec.id: submit_stages(rec, params, store) for rec in recordings}
         keys: dict[str, dict[str, str]] = {}
-        for recording_id_, chain in chains.items():
-            reason = _reason(chain)
-            if reason is not None:
-                failures[recording_id_] = reason
-                logger.warning("recording %s left out: %s", recording_id_, reason)
-                continue
-            keys[recording_id_] = {s.name: f.result() for s, f in zip(STAGES, chain, strict=True)}
+        failures: dict[str, str] = {}
+        for rid, chain in chains.items():
+            outcome = stage_keys_or_reason(chain)
+            if isinstance(outcome, str):
+                logger.warning("recording %s left out: %s", rid, outcome)
+                failures[rid] = outcome
+            else:
+                keys[rid] = outcome
         if not keys:
-            return PreprocessSummary(
-                task=task_name,
-                dataset_id=None,
-                dataset_path=None,
-                episodes=0,
-                frames=0,
-                recordings=[],
-                failures=failures,
-            )
+            return PreprocessSummary(task=task_name, failures=failures)
 
-        dataset = dataset_task.with_options(
+        build = dataset_task.with_options(
             result_storage=settings.path("datasets"), persist_result=True
         )
-        dataset_id = dataset(
+        dataset_id = build(
             task_name,
             {rid: k[VISUAL.name] for rid, k in keys.items()},
             keys,
             params.model_dump(mode="json"),
             params.dataset,
         )
-        opened = open_dataset(settings.path("datasets") / dataset_id)
-        register_dataset(registry, opened)
+        dataset = open_dataset(settings.path("datasets") / dataset_id)
+        register_dataset(registry, dataset)
         logger.info(
             "dataset %s: %d episodes, %d frames from %d recordings (%d left out)",
             dataset_id,
-            opened.info.num_episodes,
-            opened.info.num_frames,
+            dataset.info.num_episodes,
+            dataset.info.num_frames,
             len(keys),
             len(failures),
         )
         return PreprocessSummary(
             task=task_name,
             dataset_id=dataset_id,
-            dataset_path=str(opened.path),
-            episodes=opened.info.num_episodes,
-            frames=opened.info.num_frames,
+            dataset_path=str(dataset.path),
+            episodes=dataset.info.num_episodes,
+            frames=dataset.info.num_frames,
             recordings=sorted(keys),
             failures=failures,
         )
