@@ -30,7 +30,6 @@ from tasks.pipeline import (
     ObjectStageParams,
     RowParams,
     RowStageParams,
-    VisualStageParams,
     dataset_task,
     decode_task,
     objects_task,
@@ -40,6 +39,7 @@ from tasks.pipeline import (
     visual_task,
 )
 from tasks.retarget import RetargetParams
+from tasks.visual import VisualParams
 
 # Two cores here; recordings fan out over this many threads (DESIGN.md 11: bound the pool).
 MAX_WORKERS = 2
@@ -53,7 +53,7 @@ class PreprocessParams(BaseModel, frozen=True):
     retarget: RetargetParams = Field(default_factory=RetargetParams)
     objects: ObjectParams = Field(default_factory=ObjectParams)
     rows: RowParams = Field(default_factory=RowParams)
-    visual: VisualStageParams = Field(default_factory=VisualStageParams)
+    visual: VisualParams = Field(default_factory=VisualParams)
     dataset: DatasetParams = Field(default_factory=DatasetParams)
 
 

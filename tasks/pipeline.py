@@ -31,7 +31,6 @@ from pydantic import BaseModel, Field
 
 from schemas.constants import PALM_CENTER
 from schemas.errors import StageError
-from schemas.geometry import invert_T, transform_points
 from schemas.task_specs import TaskSpec
 from storage.artefacts import ArtefactStore, StageSpec
 from storage.datasets import DatasetCachePolicy, DatasetWriter, EpisodeMeta, dataset_id
@@ -55,11 +54,10 @@ from tasks.decode import (
     write_decoded,
 )
 from tasks.objects import ObjectParams, localize_objects, select_sweep_frames
-from tasks.perception.inpaint import horizontal_plane, make_inpainter
 from tasks.phases import PHASES_VERSION, PhaseParams, PhaseResult, detect_phases
 from tasks.recordings import open_recording
 from tasks.retarget import RETARGET_VERSION, RetargetParams, RetargetResult, retarget_hands
-from tasks.visual import VisualParams, background_plates, visual_frames
+from tasks.visual import VisualParams, episode_visual_frames
 
 log = logging.getLogger(__name__)
 
@@ -282,12 +280,6 @@ def load_rows(rows_key: str) -> list[EpisodeRows]:
 # --- visual (arm removed, virtual gripper and object keypoints drawn) ---------------------------
 
 
-class VisualStageParams(BaseModel, frozen=True):
-    visual: VisualParams = Field(default_factory=VisualParams)
-    # Sweep frames kept as background plates for inpainting (evenly spaced over the sweep).
-    num_plates: int = Field(6, ge=1)
-
-
 _IMAGES_SCHEMA = pa.schema(
     [
         pa.field("episode", pa.int64()),
@@ -298,49 +290,16 @@ _IMAGES_SCHEMA = pa.schema(
 
 
 @task(name="visual", cache_policy=VISUAL.cache_policy)
-def visual_task(decode_key: str, objects_key: str, rows_key: str, params: VisualStageParams) -> str:
+def visual_task(decode_key: str, objects_key: str, rows_key: str, params: VisualParams) -> str:
     """Policy images of every kept frame (paper 3.2), one Parquet file of JPEGs."""
 
     def write(folder: Path) -> None:
         decoded = load_decoded(decode_key)
-        arrays, K = decoded.arrays, decoded.camera.K
-        objects = load_objects(objects_key)
-        sweep = objects.sweep_frames
-        picks = sweep[
-            np.linspace(0, len(sweep) - 1, min(params.num_plates, len(sweep))).round().astype(int)
-        ]
-        plates = background_plates(
-            decoded.iter_images_at(picks),
-            K,
-            arrays.T_world_camera[picks],
-            arrays.landmarks_world[picks],
-            params.visual,
-        )
-        inpainter = make_inpainter(
-            params.visual.inpaint, plates, horizontal_plane(objects.points_world)
-        )
-        # Keypoints ride with their object: in its own frame once, then through its poses.
-        points_obj = transform_points(
-            invert_T(objects.T_world_objects)[:, None], objects.points_world
-        )
+        sweep = load_objects(objects_key).sweep_frames
         with pq.ParquetWriter(folder / VISUAL_IMAGES, _IMAGES_SCHEMA) as writer:
             for episode, rows in enumerate(load_rows(rows_key)):
-                sl = slice(rows.first_frame, rows.last_frame + 1)
-                T_world_objects = rows.T_world_ref @ rows.T_ref_objects  # (n, M, 4, 4)
-                frames = visual_frames(
-                    decoded.iter_images(rows.first_frame, rows.last_frame + 1),
-                    K,
-                    arrays.T_world_camera[sl],
-                    arrays.landmarks_world[sl],
-                    rows.T_world_ref @ rows.T_ref_ee,
-                    rows.hand_valid,
-                    rows.grasp,
-                    rows.grasp_closed,
-                    transform_points(T_world_objects[:, :, None], points_obj[None]),
-                    params.visual,
-                    inpainter,
-                )
-                jpegs = (encode_jpeg(f.rendered, params.visual.jpeg_quality) for f in frames)
+                frames = episode_visual_frames(decoded, rows, sweep, params)
+                jpegs = (encode_jpeg(f.rendered, params.jpeg_quality) for f in frames)
                 for start in range(0, rows.length, FRAMES_PER_GROUP):
                     chunk = list(itertools.islice(jpegs, FRAMES_PER_GROUP))
                     first = rows.first_frame + start

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import time
 from pathlib import Path
 
@@ -14,12 +15,14 @@ from prefect.client.orchestration import get_client
 from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterId
 from projectaria_tools.core import calibration
 from scipy.spatial.transform import Rotation
+from typer.testing import CliRunner
 
+from flows.cli import app
 from flows.preprocess import PreprocessParams, preprocess
 from schemas.errors import HumanEgoError, NotFoundError
 from schemas.geometry import invert_T, make_T
 from schemas.task_specs import SERVE_BREAD
-from storage.datasets import open_dataset, registered_datasets
+from storage.datasets import open_dataset, register_dataset, registered_datasets
 from storage.registry import Registry
 from storage.registry.models import Recording
 from tasks import pipeline
@@ -360,3 +363,39 @@ def test_flow_second_run_is_all_cache_hits_and_a_retarget_change_reruns_only_lat
     registry = Registry.from_settings(data_settings)
     assert len(registered_datasets(registry, task="serve_bread")) == 2
     registry.close()
+
+
+# --- the command line ---------------------------------------------------------------------------
+
+
+def test_cli_preprocess_prints_each_left_out_recording_on_one_line(
+    prefect_harness, data_settings, frames_upload
+):
+    recording_id = _register(data_settings, frames_upload)
+    result = CliRunner().invoke(app, ["preprocess", "--task", "serve_bread"])
+    assert result.exit_code == 1
+    lines = result.stderr.strip().splitlines()
+    assert f"error: recording {recording_id}: phases: no manipulation phase" in lines[0]
+    assert lines[-1] == "no dataset: all 1 recording(s) failed"
+
+
+def test_cli_preprocess_of_an_unknown_recording_is_one_error_line(prefect_harness, data_settings):
+    result = CliRunner().invoke(app, ["preprocess", "--recording", "nope"])
+    assert result.exit_code == 1
+    assert result.stderr.strip() == "error: recording 'nope': not in the registry"
+
+
+def test_cli_datasets_lists_registered_datasets_as_json(data_settings, tmp_path):
+    from tests.test_datasets import _write
+
+    path, _ = _write(tmp_path)
+    registry = Registry.from_settings(data_settings)
+    register_dataset(registry, open_dataset(path))
+    registry.close()
+    result = CliRunner().invoke(app, ["datasets", "--json"])
+    assert result.exit_code == 0
+    rows = json.loads(result.stdout)
+    assert [(r["id"], r["task"], r["episodes"], r["frames"]) for r in rows] == [
+        ("ds-1", "serve_bread", 2, 160)
+    ]
+    assert set(rows[0]) >= {"id", "task", "path", "episodes", "frames", "created_at"}
