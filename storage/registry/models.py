@@ -187,3 +187,17 @@ class Evaluation(Base):
             "out_dir": self.out_dir,
             "created_at": self.created_at.isoformat(),
         }
+
+
+class BestRun(Base):
+    """Append-only history of the best policy per task: a row each time a retrain beats the
+    previous best (the current best is a task's newest row)."""
+
+    __tablename__ = "best_runs"
+
+    id: Mapped[int] = mapped_column(primary_key=True, autoincrement=True)
+    task: Mapped[str] = mapped_column(String(128), index=True)
+    run_id: Mapped[str] = mapped_column(String(64))
+    success_rate: Mapped[float]  # mean over the evaluated conditions
+    evaluation_ids: Mapped[list[str]] = mapped_column(JSON)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utc_now)

@@ -1,0 +1,2 @@
+-- The Prefect server's own database beside the registry's (POSTGRES_DB creates `humanego`).
+CREATE DATABASE prefect OWNER humanego;

@@ -1,0 +1,236 @@
+"""The service end to end: `humanego serve` as a user starts it, uploads dropped into its inbox.
+
+The slow tests start the real thing (Prefect server, served deployments, watcher) on a
+temporary data dir and a free port; the fast ones check the watcher and the deployments alone.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import httpx
+import psutil
+import pytest
+import yaml
+from prefect.utilities.callables import parameter_schema
+
+from flows.deployments import build_deployments
+from flows.retrain import retrain_and_evaluate
+from flows.service_flows import INGEST, NIGHTLY, PREPROCESS, preprocess_task
+from flows.service_settings import ServiceSettings
+from flows.watcher import InboxWatcher, unbuilt_tasks
+from storage.datasets import registered_datasets
+from storage.registry import Recording, Registry
+from tasks.ingest import Upload
+
+ROOT = Path(__file__).parents[1]
+HUMANEGO = str(Path(sys.executable).parent / "humanego")
+SERVICE_TIMEOUT_S = 900.0
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def drop_upload(upload: Path, inbox: Path) -> None:
+    """Copy an upload as a user would: the folder first, its `.done` marker last."""
+    target = inbox / upload.parent.name
+    target.mkdir(parents=True, exist_ok=True)
+    shutil.copytree(upload, target / upload.name)
+    (target / f"{upload.name}.done").touch()
+
+
+@dataclass
+class Service:
+    data_dir: Path
+    port: int
+    env: dict[str, str]
+    process: subprocess.Popen | None = None
+
+    @property
+    def api(self) -> str:
+        return f"http://127.0.0.1:{self.port}/api"
+
+    def start(self) -> None:
+        log = (self.data_dir / "service.log").open("ab")
+        self.process = subprocess.Popen(
+            [HUMANEGO, "serve", "--port", str(self.port)],
+            env=self.env,
+            cwd=ROOT,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
+        log.close()
+        wait_for(lambda: self._deployment_ready(), "deployments served", 600)
+
+    def _deployment_ready(self) -> bool:
+        assert self.process is not None
+        if self.process.poll() is not None:
+            raise AssertionError(f"humanego serve exited:\n{self.log()[-3000:]}")
+        return "serving; dashboard" in self.log()
+
+    def log(self) -> str:
+        return (self.data_dir / "service.log").read_text(errors="replace")
+
+    def tree(self) -> list[psutil.Process]:
+        assert self.process is not None
+        root = psutil.Process(self.process.pid)
+        return [root, *root.children(recursive=True)]
+
+    def stop(self) -> list[psutil.Process]:
+        """SIGTERM, as a process manager would; returns the processes that were running."""
+        assert self.process is not None
+        tree = self.tree()
+        self.process.send_signal(signal.SIGTERM)
+        self.process.wait(timeout=120)
+        return tree
+
+    def kill(self) -> None:
+        """SIGKILL to every process of the service at once: a power cut, in effect."""
+        for process in self.tree():
+            with contextlib.suppress(psutil.NoSuchProcess):
+                process.kill()
+        assert self.process is not None
+        self.process.wait(timeout=30)
+
+
+def wait_for(condition: Callable[[], object], what: str, timeout_s: float) -> object:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if value := condition():
+            return value
+        time.sleep(2)
+    raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+
+
+def service_env(data_dir: Path, **extra: str) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("PREFECT_", "HUMANEGO_"))}
+    env.update(
+        HUMANEGO_DATA_DIR=str(data_dir),
+        HUMANEGO_RESCAN_S="2",
+        PREFECT_FLOWS_HEARTBEAT_FREQUENCY="",
+        MUJOCO_GL="egl",
+        **extra,
+    )
+    return env
+
+
+@pytest.fixture
+def service(tmp_path: Path) -> Iterator[Service]:
+    svc = Service(tmp_path / "data", free_port(), service_env(tmp_path / "data"))
+    svc.data_dir.mkdir()
+    yield svc
+    if svc.process is not None and svc.process.poll() is None:
+        svc.kill()
+
+
+def registry_state(registry: Registry) -> tuple[list[Recording], list]:
+    return registry.recordings(status="accepted"), registered_datasets(registry)
+
+
+def full_dataset(registry: Registry, n: int) -> object:
+    recordings, datasets = registry_state(registry)
+    return len(recordings) == n and any(len(d.recording_ids) == n for d in datasets)
+
+
+def schedules(api: str, name: str) -> list[dict]:
+    deployment = httpx.get(f"{api}/deployments/name/{name}", timeout=30).json()
+    return deployment["schedules"]
+
+
+# --- fast: the watcher and the deployments without a server ---------------------------------
+
+
+def test_watcher_starts_one_ingest_per_batch_of_complete_uploads(tmp_path: Path) -> None:
+    inbox = tmp_path / "inbox"
+    (inbox / "serve_bread" / "a").mkdir(parents=True)
+    (inbox / "serve_bread" / "a.done").touch()
+    (inbox / "serve_bread" / "b").mkdir()  # no marker, just written: not complete yet
+    started: list[list[Upload]] = []
+    watcher = InboxWatcher(inbox, tmp_path / "ingesting", started.append, 30.0, 1.0, 300.0)
+
+    now = time.time()
+    assert [u.name for u in watcher.scan(now)] == ["a"]
+    assert watcher.scan(now + 1) == []  # its ingest is running: not started again
+    assert [u.name for u in watcher.scan(now + 40)] == ["b"]  # quiet for 30 s: complete
+    assert [u.name for u in watcher.scan(now + 400)] == ["a", "b"]  # still there: retried
+    shutil.rmtree(inbox / "serve_bread" / "a")
+    (inbox / "serve_bread" / "a.done").unlink()
+    assert watcher.scan(now + 401) == []
+    assert len(started) == 3
+
+
+def test_deployments_have_typed_parameter_forms() -> None:
+    deployments = {d.name: d for d in build_deployments(ServiceSettings())}
+    assert {f"{d.flow_name}/{d.name}" for d in deployments.values()} >= {INGEST, PREPROCESS}
+    form = parameter_schema(preprocess_task.fn).model_dump()
+    assert set(form["properties"]) == {"task", "recording_id"}
+    assert form["properties"]["task"]["default"] == "serve_bread"
+    nightly = parameter_schema(retrain_and_evaluate.fn).model_dump()
+    assert form["properties"]["task"]["default"] == "serve_bread"
+    assert nightly["properties"]["trials"]["type"] == "integer"
+    (schedule,) = deployments["nightly"].schedules
+    assert schedule.schedule.cron == "0 2 * * *"
+
+
+def test_tasks_whose_recordings_are_in_no_dataset_are_found(tmp_path: Path) -> None:
+    registry = Registry(f"sqlite:///{tmp_path / 'registry.db'}")
+    registry.save_recording(
+        Recording(
+            id="a" * 64, task="serve_bread", status="accepted", original_name="a", raw_path="a"
+        )
+    )
+    assert unbuilt_tasks(registry) == ["serve_bread"]
+    registry.close()
+
+
+def test_compose_file_names_server_database_workers_watcher_and_volumes() -> None:
+    compose = yaml.safe_load((ROOT / "docker" / "compose.yaml").read_text())
+    assert {"postgres", "prefect-server", "worker", "watcher"} <= set(compose["services"])
+    assert {"data", "pgdata"} <= set(compose["volumes"])
+    for name in ("worker", "watcher"):
+        assert any(v.startswith("data:") for v in compose["services"][name]["volumes"])
+
+
+# --- slow: the real service ------------------------------------------------------------------
+
+
+def run_three_uploads(service: Service, synthetic_uploads: Callable[..., list[Path]]) -> float:
+    uploads = synthetic_uploads(3, seed=11)
+    service.start()
+    started = time.monotonic()
+    for upload in uploads:
+        drop_upload(upload, service.data_dir / "inbox")
+    registry = Registry(
+        service.env.get("HUMANEGO_DATABASE_URL") or f"sqlite:///{service.data_dir / 'registry.db'}"
+    )
+    wait_for(lambda: full_dataset(registry, 3), "3 recordings and their dataset", SERVICE_TIMEOUT_S)
+    took = time.monotonic() - started
+    registry.close()
+    return took
+
+
+@pytest.mark.slow
+def test_three_uploads_become_recordings_and_a_dataset_with_no_other_action(
+    service: Service, synthetic_uploads: Callable[..., list[Path]]
+) -> None:
+    took = run_three_uploads(service, synthetic_uploads)
+    print(f"3 uploads -> 3 recordings + dataset in {took:.0f} s")
+    (nightly,) = [s for s in schedules(service.api, NIGHTLY)]
+    assert nightly["schedule"]["cron"] == "0 2 * * *"
+    tree = service.stop()
+    assert service.process.returncode == 0
+    assert not [p.pid for p in tree if p.is_running() and p.status() != psutil.STATUS_ZOMBIE]
