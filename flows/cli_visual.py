@@ -20,8 +20,7 @@ def preview_dataset_episode(dataset_id: str, episode: int, out: Path | None) -> 
     """Write `<out>/<dataset_id>_episode_<N>.mp4` and `.rrd`; returns both paths."""
     from tqdm import tqdm
 
-    from tasks.objects import ObjectParams, select_sweep_frames
-    from tasks.pipeline import load_decoded, load_phases, load_rows
+    from tasks.pipeline import load_decoded, load_objects, load_rows
     from tasks.visual import VisualParams, episode_visual_frames, write_episode_preview
 
     settings = get_settings()
@@ -38,16 +37,14 @@ def preview_dataset_episode(dataset_id: str, episode: int, out: Path | None) -> 
         )
     meta = metas[0]
     keys = {stage: dataset.info.stage_keys[f"{meta['recording_id']}/{stage}"] for stage in
-            ("decode", "phases", "rows")}  # fmt: skip
+            ("decode", "objects", "rows")}  # fmt: skip
     decoded = load_decoded(keys["decode"])
     rows = next(r for r in load_rows(keys["rows"]) if r.first_frame == meta["first_frame"])
-    arrays = decoded.arrays
-    # The scene sweep before the recording's first manipulation (paper E.1) gives the plates.
-    first = load_phases(keys["phases"]).episodes[0][0]
-    sweep = select_sweep_frames(
-        arrays.timestamps_ns, arrays.T_world_camera, first, ObjectParams().sweep
-    )
-    frames = episode_visual_frames(decoded, rows, sweep, VisualParams())
+    # The sweep frames the objects stage used (paper E.1) give the plates, and the dataset's
+    # own visual parameters the images, so the preview shows exactly the dataset's images.
+    sweep = load_objects(keys["objects"]).sweep_frames
+    visual = VisualParams.model_validate(dataset.info.stage_params.get("visual", {}))
+    frames = episode_visual_frames(decoded, rows, sweep, visual)
     folder = out or Path.cwd()
     name = f"{dataset_id}_episode_{episode}"
     mp4, rrd = folder / f"{name}.mp4", folder / f"{name}.rrd"
