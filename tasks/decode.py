@@ -25,7 +25,6 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from projectaria_tools.core import calibration
 from pydantic import BaseModel, Field
-from tqdm import tqdm
 
 from schemas.constants import POLICY_IMAGE_HEIGHT, POLICY_IMAGE_WIDTH
 from schemas.errors import StageError
@@ -247,9 +246,7 @@ def decode_jpeg(data: bytes) -> np.ndarray:
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
-def write_decoded(
-    recording: Recording, params: DecodeParams, folder: Path, label: str = ""
-) -> DecodedRecording:
+def write_decoded(recording: Recording, params: DecodeParams, folder: Path) -> DecodedRecording:
     """Decode a whole recording into `folder` (arrays, camera, JPEG frames), streaming frames."""
     target = policy_calibration(recording.rgb_calibration, params)
     camera = pinhole_camera(target)
@@ -261,8 +258,7 @@ def write_decoded(
     n = len(arrays.timestamps_ns)
     with pq.ParquetWriter(folder / FRAMES_FILE, _FRAMES_SCHEMA) as writer:
         batch: dict[str, list] = {"frame_index": [], "timestamp_ns": [], "jpeg": []}
-        frames = recording.iter_frames()
-        for frame in tqdm(frames, total=n, desc=f"decode {label}".strip(), disable=None):
+        for frame in recording.iter_frames():
             if frame.timestamp_ns != arrays.timestamps_ns[frame.index]:
                 raise StageError(
                     f"decode: frame {frame.index} has timestamp {frame.timestamp_ns},"

@@ -109,9 +109,7 @@ def decode_task(recording_id: str, recording_path: str, params: DecodeParams) ->
     return _build(
         DECODE,
         key,
-        lambda folder: write_decoded(
-            open_recording(Path(recording_path)), params, folder, label=recording_id[:12]
-        ),
+        lambda folder: write_decoded(open_recording(Path(recording_path)), params, folder),
     )
 
 
