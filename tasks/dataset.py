@@ -191,17 +191,20 @@ def _split_hash(recording_id: str, seed: str) -> float:
 
 
 def split_recordings(recording_ids: Sequence[str], params: SplitParams) -> dict[str, str]:
-    """ "train" | "val" per recording, from a hash of its id: stable when recordings are added.
+    """The split ("train" | "val") of each recording, from a hash of its id: stable as
+    recordings are added.
 
-    With two or more recordings at least one is validation (the lowest hash), so a small
-    dataset still reports a validation loss.
+    With two or more recordings at least one is validation (the lowest hash) and one training,
+    so a small dataset still reports a validation loss; a single recording is training.
     """
     ids = sorted(set(recording_ids))
+    if len(ids) <= 1:  # a one-recording dataset is for training
+        return dict.fromkeys(ids, "train")
     u = {rid: _split_hash(rid, params.seed) for rid in ids}
     split = {rid: "val" if u[rid] < params.val_fraction else "train" for rid in ids}
-    if len(ids) >= 2 and params.val_fraction > 0 and "val" not in split.values():
+    if params.val_fraction > 0 and "val" not in split.values():
         split[min(ids, key=u.__getitem__)] = "val"
-    if len(ids) >= 2 and "train" not in split.values():
+    if "train" not in split.values():
         split[max(ids, key=u.__getitem__)] = "train"
     return split
 

@@ -223,7 +223,7 @@ def test_split_by_recording_is_deterministic_and_has_a_validation_recording():
     split = split_recordings(ids, SplitParams())
     assert split == split_recordings(list(reversed(ids)), SplitParams())
     assert "val" in split.values() and "train" in split.values()
-    assert split_recordings(ids[:1], SplitParams()) in ({ids[0]: "train"}, {ids[0]: "val"})
+    assert split_recordings(ids[:1], SplitParams()) == {ids[0]: "train"}
     assert set(split_recordings(ids[:2], SplitParams()).values()) == {"train", "val"}
     more = split_recordings([*ids, *(f"{i:064x}" for i in range(5, 40))], SplitParams())
     assert all(more[i] == split[i] for i in ids[1:]) or sum(s == "val" for s in split.values()) == 1
