@@ -14,6 +14,7 @@ import socket
 import subprocess
 import sys
 import time
+import uuid
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -121,7 +122,6 @@ def service_env(data_dir: Path, **extra: str) -> dict[str, str]:
     env.update(
         HUMANEGO_DATA_DIR=str(data_dir),
         HUMANEGO_RESCAN_S="2",
-        PREFECT_FLOWS_HEARTBEAT_FREQUENCY="",
         MUJOCO_GL="egl",
         **extra,
     )
@@ -234,3 +234,158 @@ def test_three_uploads_become_recordings_and_a_dataset_with_no_other_action(
     tree = service.stop()
     assert service.process.returncode == 0
     assert not [p.pid for p in tree if p.is_running() and p.status() != psutil.STATUS_ZOMBIE]
+
+
+@pytest.fixture
+def postgres_databases() -> Iterator[tuple[str, str]]:
+    """Two fresh databases on the local PostgreSQL (Prefect's, the registry's); dropped after."""
+    psycopg = pytest.importorskip("psycopg")
+    try:
+        admin = psycopg.connect(PG_ADMIN, autocommit=True, connect_timeout=3)
+    except psycopg.OperationalError:
+        pytest.skip("no PostgreSQL server answers on 127.0.0.1:5432")
+    names = [f"humanego_test_{uuid.uuid4().hex[:8]}_{part}" for part in ("prefect", "registry")]
+    for name in names:
+        admin.execute(f'CREATE DATABASE "{name}"')
+    yield (
+        f"postgresql+asyncpg://postgres@127.0.0.1:5432/{names[0]}",
+        f"postgresql+psycopg://postgres@127.0.0.1:5432/{names[1]}",
+    )
+    for name in names:
+        admin.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+    admin.close()
+
+
+PG_ADMIN = "postgresql://postgres@127.0.0.1:5432/postgres"
+
+
+@pytest.mark.slow
+def test_three_uploads_on_postgresql(
+    tmp_path: Path,
+    postgres_databases: tuple[str, str],
+    synthetic_uploads: Callable[..., list[Path]],
+) -> None:
+    prefect_url, registry_url = postgres_databases
+    data_dir = tmp_path / "data"
+    data_dir.mkdir()
+    env = service_env(
+        data_dir,
+        PREFECT_SERVER_DATABASE_CONNECTION_URL=prefect_url,
+        HUMANEGO_DATABASE_URL=registry_url,
+    )
+    service = Service(data_dir, free_port(), env)
+    try:
+        took = run_three_uploads(service, synthetic_uploads)
+        print(f"PostgreSQL: 3 uploads -> 3 recordings + dataset in {took:.0f} s")
+        assert not (data_dir / "registry.db").exists()
+        assert not (data_dir / "prefect" / "prefect.db").exists()
+        assert schedules(service.api, NIGHTLY)
+        service.stop()
+    finally:
+        if service.process is not None and service.process.poll() is None:
+            service.kill()
+
+
+def stage_artefacts(data_dir: Path) -> dict[Path, float]:
+    """Every finished stage artefact folder, with its modification time."""
+    root = data_dir / "artefacts"
+    return {
+        p: p.stat().st_mtime for p in root.glob("*/*") if p.is_dir() and not p.name.startswith(".")
+    }
+
+
+@pytest.mark.slow
+def test_a_service_killed_mid_preprocessing_finishes_from_cached_stages_after_a_restart(
+    service: Service, synthetic_uploads: Callable[..., list[Path]]
+) -> None:
+    uploads = synthetic_uploads(3, seed=11)
+    service.start()
+    for upload in uploads:
+        drop_upload(upload, service.data_dir / "inbox")
+    registry = Registry(f"sqlite:///{service.data_dir / 'registry.db'}")
+    wait_for(lambda: len(stage_artefacts(service.data_dir)) >= 3, "some stages done", 600)
+    assert not registered_datasets(registry)
+    service.kill()
+    before = stage_artefacts(service.data_dir)
+
+    service.start()
+    wait_for(lambda: full_dataset(registry, 3), "the dataset after the restart", SERVICE_TIMEOUT_S)
+    after = stage_artefacts(service.data_dir)
+    assert {p: after[p] for p in before} == before  # finished stages were reused, not redone
+    assert len(registry.recordings()) == 3
+    assert len(list((service.data_dir / "raw").iterdir())) == 3
+    assert len({d.id for d in registered_datasets(registry) if len(d.recording_ids) == 3}) == 1
+    registry.close()
+    service.stop()
+
+
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+
+
+@pytest.mark.slow
+def test_the_dashboard_lists_deployments_and_runs_one_started_from_its_form(
+    service: Service, tmp_path: Path
+) -> None:
+    sync_api = pytest.importorskip("playwright.sync_api")
+    if not CHROMIUM.exists():
+        pytest.skip("Debian's chromium is not installed (scripts/setup.sh installs it)")
+    empty_inbox = tmp_path / "empty_inbox"
+    empty_inbox.mkdir()
+    service.start()
+    ui = f"http://127.0.0.1:{service.port}"
+    with sync_api.sync_playwright() as p:
+        browser = p.chromium.launch_persistent_context(
+            str(tmp_path / "chromium-profile"),
+            executable_path=str(CHROMIUM),
+            args=CHROMIUM_ARGS,
+            headless=True,
+        )
+        page = browser.new_page()
+        page.set_default_timeout(120_000)
+        page.goto(f"{ui}/deployments")
+        skip = page.get_by_role("button", name="Skip")
+        with contextlib.suppress(sync_api.TimeoutError):  # "Join the Prefect Community"
+            skip.click(timeout=30_000)  # opens on a first visit only
+        for name in ("ingest", "preprocess", "train", "evaluate", "nightly"):
+            sync_api.expect(page.get_by_role("link", name=name, exact=True).first).to_be_visible()
+        sync_api.expect(page.get_by_text("At 02:00 AM every day").first).to_be_visible()
+
+        page.get_by_role("link", name="ingest", exact=True).first.click()
+        page.get_by_role("button", name="Run").first.click()
+        page.get_by_text("Custom run").click()
+        page.get_by_label("inbox").fill(str(empty_inbox))
+        page.get_by_role("button", name="Submit").click()
+        page.wait_for_url("**/runs/flow-run/**")
+        sync_api.expect(page.get_by_text("Completed").first).to_be_visible(timeout=300_000)
+        browser.close()
+    runs = httpx.post(
+        f"{service.api}/flow_runs/filter",
+        json={"flow_runs": {"state": {"type": {"any_": ["COMPLETED"]}}}},
+        timeout=30,
+    ).json()
+    assert any(r["parameters"].get("inbox") == str(empty_inbox) for r in runs)
+    service.stop()
+
+
+def test_a_setting_selects_the_fan_out_task_runner(monkeypatch: pytest.MonkeyPatch) -> None:
+    from prefect.task_runners import ThreadPoolTaskRunner
+    from prefect_dask import DaskTaskRunner
+
+    from flows.service_flows import task_runner
+    from flows.service_settings import get_service_settings
+
+    monkeypatch.setenv("HUMANEGO_FANOUT_WORKERS", "3")
+    threads = task_runner(get_service_settings())
+    assert isinstance(threads, ThreadPoolTaskRunner) and threads._max_workers == 3
+    monkeypatch.setenv("HUMANEGO_TASK_RUNNER", "dask")
+    monkeypatch.setenv("HUMANEGO_TASK_RUNNER_ADDRESS", "tcp://10.0.0.5:8786")
+    dask = task_runner(get_service_settings())
+    assert isinstance(dask, DaskTaskRunner) and dask.address == "tcp://10.0.0.5:8786"
