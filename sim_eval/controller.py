@@ -93,6 +93,8 @@ class ChunkController:
         self._traj_p: np.ndarray | None = None  # (J, 2, 3) blended waypoints
         self._traj_R: np.ndarray | None = None
         self._latched = np.zeros(2, dtype=bool)
+        self._closed = np.zeros(2, dtype=bool)
+        self._active = np.zeros(2, dtype=bool)
 
     def _blend(self, new_p: np.ndarray, new_R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Blend the new waypoints (J, 2, ...) with the remaining old ones on their overlap."""
@@ -107,16 +109,31 @@ class ChunkController:
         return p, R
 
     def update(self, chunk: Chunk) -> ControlTargets:
-        """One cycle's targets from the latest plan."""
+        """One cycle's targets from a new plan."""
         p = self.params
         new_p = np.asarray(chunk.positions, dtype=np.float64)[self._index]
         new_R = np.asarray(chunk.rotations, dtype=np.float64)[self._index]
-        grasp, hand_mask = chunk.grasp, chunk.hand_mask
-        traj_p, traj_R = self._blend(new_p, new_R)
-        self._traj_p, self._traj_R = traj_p, traj_R
-        want_p = p.ema_alpha * traj_p[0] + (1 - p.ema_alpha) * self.target_p
-        want_R = _slerp(self.target_R, traj_R[0], p.ema_alpha)
-        # Safety cage against the previous target.
+        self._traj_p, self._traj_R = self._blend(new_p, new_R)
+        self._active = np.asarray(chunk.hand_mask, dtype=bool)
+        closed = np.any(np.asarray(chunk.grasp) > p.grasp_threshold, axis=0) & self._active
+        if p.grasp_latch:
+            self._latched |= closed
+            closed = closed | self._latched
+        self._closed = closed
+        return self._track()
+
+    def advance(self) -> ControlTargets:
+        """One cycle without a new plan: execute the stored trajectory's next waypoint (a
+        plan slower than the control rate; the paper plans every cycle)."""
+        if len(self._traj_p) > 1:
+            self._traj_p, self._traj_R = self._traj_p[1:], self._traj_R[1:]
+        return self._track()
+
+    def _track(self) -> ControlTargets:
+        """EMA / SLERP towards the trajectory's first waypoint, inside the safety cage."""
+        p, active = self.params, self._active
+        want_p = p.ema_alpha * self._traj_p[0] + (1 - p.ema_alpha) * self.target_p
+        want_R = _slerp(self.target_R, self._traj_R[0], p.ema_alpha)
         step = want_p - self.target_p
         dist = np.linalg.norm(step, axis=-1)
         scale_p = np.minimum(1.0, p.max_step_m / np.maximum(dist, 1e-12))
@@ -125,19 +142,14 @@ class ChunkController:
             axis=-1,
         )
         scale_R = np.minimum(1.0, p.max_step_rad / np.maximum(angle, 1e-12))
-        active = np.asarray(hand_mask, dtype=bool)
         self.target_p = np.where(
             active[:, None], self.target_p + step * scale_p[:, None], self.target_p
         )
         caged_R = _slerp(self.target_R, want_R, scale_R)
         self.target_R = np.where(active[:, None, None], caged_R, self.target_R)
-        closed = np.any(np.asarray(grasp) > p.grasp_threshold, axis=0) & active
-        if p.grasp_latch:
-            self._latched |= closed
-            closed = closed | self._latched
         return ControlTargets(
             T_ref_ee=make_T(self.target_R, self.target_p),
-            closed=closed,
-            active=active,
+            closed=self._closed.copy(),
+            active=active.copy(),
             caged=active & ((scale_p < 1.0) | (scale_R < 1.0)),
         )

@@ -41,6 +41,7 @@ class EnvParams(BaseModel):
     start_yaw_deg: tuple[float, float] = (-50.0, 50.0)  # jaw axis relative to the bread's
     start_tilt_deg: tuple[float, float] = (0.0, 15.0)
     success: ServeBreadParams = Field(default_factory=ServeBreadParams)
+    max_episode_s: float | None = None  # None: the task spec's limit
 
 
 @dataclass
@@ -139,14 +140,17 @@ class RobotEnv:
         return self.observe(depth=True)
 
     def _start_pose(self, side: str, rng: np.random.Generator) -> np.ndarray:
-        """IK for a random reachable pose above the anchor object (appendix D.2)."""
+        """IK for a random reachable pose above the anchor object (appendix D.2); a far
+        object needs the fingers pitched away from the base, 5° more per failed try."""
         p = self.params
         anchor = self.robot.layout.object(self.task_spec.anchor).T
+        away = anchor[:3, 3] - self.robot.arms[side].T_world_base[:3, 3]
         q0 = np.array([0.0, 1.0, 1.0, 0.0, 0.0, 0.0])
-        for _ in range(START_POSE_TRIES):
+        for attempt in range(START_POSE_TRIES):
             yaw = np.arctan2(anchor[1, 0], anchor[0, 0]) + np.deg2rad(rng.uniform(*p.start_yaw_deg))
-            tilt = np.deg2rad(rng.uniform(*p.start_tilt_deg))
-            R = grasp_rotation(yaw, tilt, rng.normal(size=3))
+            tilt = np.deg2rad(rng.uniform(*p.start_tilt_deg) + 5.0 * attempt)
+            toward = _rotz(rng.uniform(-0.5, 0.5)) @ away
+            R = grasp_rotation(yaw, tilt, toward)
             offset = rng.uniform(-p.start_offset_m, p.start_offset_m, 2)
             pos = anchor[:3, 3] + np.array([*offset, rng.uniform(*p.start_height_m)])
             result = self.ik[side].solve(make_T(R, pos), q0)
@@ -162,7 +166,8 @@ class RobotEnv:
             self.data.ctrl[arm.gripper_actuator] = 0.0 if self._closed[h] else GRIPPER_MAX_M
         self._simulate(np.asarray(command.q_target, dtype=np.float64), 1.0 / self.params.control_hz)
         outcome = self.check.update(self.snapshot())
-        if outcome is None and self.data.time >= self.task_spec.max_episode_s:
+        limit = self.params.max_episode_s or self.task_spec.max_episode_s
+        if outcome is None and self.data.time >= limit - 1e-9:
             outcome = self.check.finish()
         return self.observe(), outcome is not None, {"outcome": outcome}
 
@@ -267,7 +272,7 @@ class RobotEnv:
                 continue
             T_base_ee = self.robot.T_base_cam(side) @ T_cam_ee[h]
             T_world_ee = arm.T_world_base @ T_base_ee  # the IK works in the model's world
-            q[h] = self.ik[side].solve(T_world_ee, self._q_target[h]).q
+            q[h] = self.ik[side].solve(T_world_ee, self._q_target[h], restarts=False).q
         return q
 
     def close(self) -> None:

@@ -93,10 +93,14 @@ class TrainedAgent:
 
     needs_frontend = True
 
-    def __init__(self, run_dir: Path) -> None:
+    def __init__(self, policy: object) -> None:
+        self.policy = policy  # a tasks.policy.inference.Policy
+
+    @classmethod
+    def load(cls, run_dir: Path) -> TrainedAgent:
         from tasks.policy.inference import Policy  # torch: only when a trained policy runs
 
-        self.policy = Policy.load(run_dir)
+        return cls(Policy.load(run_dir))
 
     def reset(self, env: RobotEnv) -> None:
         pass
@@ -120,7 +124,7 @@ class AgentSpec(BaseModel):
             return OracleAgent()
         if self.run_dir is None:
             raise HumanEgoError("a trained policy needs a run folder (--run ID)")
-        return TrainedAgent(Path(self.run_dir))
+        return TrainedAgent.load(Path(self.run_dir))
 
 
 class EvalParams(BaseModel):
@@ -130,6 +134,9 @@ class EvalParams(BaseModel):
     first_seed: int = 0
     workers: int = Field(1, ge=1)
     camera_every: int = Field(5, ge=1)  # MCAP camera frames at 2 Hz
+    # Cycles per plan: 1 as in the paper (G.3); more lets a slow CPU policy finish trials, the
+    # controller executing the stored trajectory in between.
+    plan_every: int = Field(1, ge=1)
     controller: ControllerParams = Field(default_factory=ControllerParams)
     env: EnvParams = Field(default_factory=EnvParams)
 
@@ -249,9 +256,13 @@ def run_trial(
                     obs.rgb, mask, obs.T_cam_ee, obs.gripper_opening, obs.gripper_closed
                 )
             t1 = time.perf_counter()
-            chunk = agent.plan(obs, inputs)
-            t2 = time.perf_counter()
-            targets = controller.update(chunk)
+            if cycles % params.plan_every == 0:
+                chunk = agent.plan(obs, inputs)
+                t2 = time.perf_counter()
+                targets = controller.update(chunk)
+            else:
+                t2 = time.perf_counter()
+                targets = controller.advance()
             q = env.ik_targets(targets.T_ref_ee, targets.active)
             t3 = time.perf_counter()
             frame = obs.rgb if inputs is None else np.concatenate([obs.rgb, inputs.image], axis=1)

@@ -64,12 +64,15 @@ class ArmIK:
         self._jacp = np.zeros((3, robot.model.nv))
         self._jacr = np.zeros((3, robot.model.nv))
 
-    def solve(self, T_world_ee_target: np.ndarray, q_start: np.ndarray) -> IKResult:
+    def solve(
+        self, T_world_ee_target: np.ndarray, q_start: np.ndarray, restarts: bool = True
+    ) -> IKResult:
         """Joint positions whose EE frame reaches the world target, starting from `q_start`;
         when that start is stuck (joint limits, a far-off branch), again from nominal
-        elbow-up poses turned towards the target; the best result is returned."""
+        elbow-up poses turned towards the target; the best result is returned. Tracking a
+        stream of targets passes `restarts=False`: a restart may jump to another branch."""
         result = self._solve(T_world_ee_target, q_start)
-        if result.converged:
+        if result.converged or not restarts:
             return result
         p_base = invert_T(self.arm.T_world_base) @ np.append(T_world_ee_target[:3, 3], 1.0)
         yaw = np.arctan2(p_base[1], p_base[0])

@@ -9,10 +9,11 @@ cannot tell them apart; it does not import the policy package (torch) to build t
 Serve Bread script (world frame, then REF): above the bread -> down around it -> close ->
 lift -> above the plate -> lower -> open -> retreat. Each chunk runs from the arm's current
 forward-kinematics pose towards the phase's goal at a fixed speed, rotating no faster than the
-safety cage allows; a phase ends when the arm is there (or after its time limit). The grasp
-channel is constant per phase, so the any-over-horizon rule closes the gripper only once the
-arm has arrived. Placement pitches the fingers towards the plate when a vertical gripper cannot
-reach it.
+safety cage allows (position and rotation arrive together); a phase ends when the arm is
+there (or after its time limit). The grasp channel is constant per phase, so the
+any-over-horizon rule closes the gripper only once the arm has arrived. Grasp and placement
+pitch the fingers (and move the release point towards the arm, within the plate) only when a
+vertical gripper cannot reach.
 """
 
 from __future__ import annotations
@@ -189,15 +190,19 @@ class ServeBreadOracle:
         self._advance(obs, T_world_ee, goal)
         goal = self._goal(PHASES[self.phase], T_world_ee)
 
+        # Position and rotation progress together (the slower one sets the pace), so that
+        # every intermediate pose interpolates two reachable ones.
         k = np.arange(p.chunk_size) / p.fps
         delta = goal[:3, 3] - T_world_ee[:3, 3]
-        dist = float(np.linalg.norm(delta))
-        frac_p = np.minimum(1.0, p.speed_mps * k / max(dist, 1e-9))
-        pos_world = T_world_ee[:3, 3] + frac_p[:, None] * delta
         rotvec = Rotation.from_matrix(T_world_ee[:3, :3].T @ goal[:3, :3]).as_rotvec()
-        angle = float(np.linalg.norm(rotvec))
-        frac_r = np.minimum(1.0, p.turn_radps * k / max(angle, 1e-9))
-        R_world = T_world_ee[:3, :3] @ Rotation.from_rotvec(frac_r[:, None] * rotvec).as_matrix()
+        duration_s = max(
+            float(np.linalg.norm(delta)) / p.speed_mps,
+            float(np.linalg.norm(rotvec)) / p.turn_radps,
+            1e-9,
+        )
+        frac = np.minimum(1.0, k / duration_s)
+        pos_world = T_world_ee[:3, 3] + frac[:, None] * delta
+        R_world = T_world_ee[:3, :3] @ Rotation.from_rotvec(frac[:, None] * rotvec).as_matrix()
         T_cam_world = invert_T(T_world_cam)
 
         K = p.chunk_size

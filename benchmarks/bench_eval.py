@@ -1,0 +1,85 @@
+"""Simulated evaluation throughput: trials per minute, and where the time goes.
+
+Runs a few Serve Bread trials with the scripted oracle (no frontend, no network) and with a
+`cpu-small` policy behind the full robot frontend (random weights unless HUMANEGO_BENCH_RUN
+names a trained run folder: the cost is the same), and prints trials per minute and the share
+of wall time spent in physics, rendering, frontend (mask, inpaint, render, tokens), policy
+(20 Euler steps) and control (controller + IK), plus logging (MP4 + MCAP).
+
+    .venv/bin/python -m benchmarks.bench_eval
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+PARTS = ("physics_s", "render_s", "frontend_s", "policy_s", "control_s", "logging_s")
+ORACLE_TRIALS = 3
+POLICY_TRIALS = 1
+POLICY_EPISODE_S = 10.0  # a random policy never finishes: cap its episode
+
+
+def _cpu_small_agent():
+    import numpy as np
+    import torch
+
+    from sim_eval.evaluate import TrainedAgent
+    from tasks.policy.config import resolve_config
+    from tasks.policy.data import Normalizer
+    from tasks.policy.inference import Policy
+    from tasks.policy.model import PolicyModel
+
+    run = os.environ.get("HUMANEGO_BENCH_RUN")
+    if run:
+        return TrainedAgent.load(Path(run))
+    config = resolve_config("cpu-small")
+    norm = Normalizer(
+        hand_pos_mean=np.zeros((2, 3), np.float32),
+        hand_pos_std=np.full((2, 3), 0.1, np.float32),
+        anchor_pos_mean=np.zeros(3, np.float32),
+        anchor_pos_std=np.full(3, 0.1, np.float32),
+    )
+    return TrainedAgent(Policy(PolicyModel(config.model), config, norm, torch.device("cpu")))
+
+
+def _run(label: str, agent, trials: int, params, out: Path) -> None:
+    from sim_eval.env import RobotEnv
+    from sim_eval.evaluate import get_condition, run_trial
+
+    env = RobotEnv(params.task, get_condition(params.condition), params=params.env)
+    totals = dict.fromkeys(PARTS, 0.0)
+    sim_s = 0.0
+    start = time.perf_counter()
+    for seed in range(trials):
+        result = run_trial(env, agent, seed, out / label, params)
+        sim_s += result.duration_s
+        for part in PARTS:
+            totals[part] += result.times_s[part]
+    wall = time.perf_counter() - start
+    env.close()
+    shares = ", ".join(f"{p[:-2]} {100 * totals[p] / wall:.0f}%" for p in PARTS)
+    print(
+        f"{label}: {trials} trials in {wall:.1f} s = {60 * trials / wall:.2f} trials/min, "
+        f"{sim_s / wall:.2f}x real time; {shares}; other "
+        f"{100 * (1 - sum(totals.values()) / wall):.0f}% (scene build, reset, IK start pose)"
+    )
+
+
+def main() -> None:
+    from sim_eval.env import EnvParams
+    from sim_eval.evaluate import EvalParams, OracleAgent
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp)
+        _run("oracle", OracleAgent(), ORACLE_TRIALS, EvalParams(), out)
+        capped = EvalParams(env=EnvParams(max_episode_s=POLICY_EPISODE_S))
+        _run("cpu-small", _cpu_small_agent(), POLICY_TRIALS, capped, out)
+
+
+if __name__ == "__main__":
+    main()
