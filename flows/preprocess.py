@@ -8,6 +8,8 @@ tracked, an object not found) is reported with its reason and left out.
 
 from __future__ import annotations
 
+import logging
+
 from prefect import flow, get_run_logger
 from prefect.futures import PrefectFuture
 from prefect.task_runners import ThreadPoolTaskRunner
@@ -43,6 +45,19 @@ from tasks.visual import VisualParams
 
 # Two cores here; recordings fan out over this many threads (DESIGN.md 11: bound the pool).
 MAX_WORKERS = 2
+
+
+class _NoTracebackForBadInput(logging.Filter):
+    """A stage's HumanEgoError is logged as its one line: tracebacks are for bugs (STYLE.md)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.exc_info and isinstance(record.exc_info[1], HumanEgoError):
+            record.exc_info = None
+            record.exc_text = None
+        return True
+
+
+_BAD_INPUT_FILTER = _NoTracebackForBadInput()
 
 
 class PreprocessParams(BaseModel, frozen=True):
@@ -125,6 +140,7 @@ def preprocess(
     params: PreprocessParams | None = None,
 ) -> PreprocessSummary:
     """Build (or find) the dataset of a task's recordings, or of one recording."""
+    logging.getLogger("prefect.task_runs").addFilter(_BAD_INPUT_FILTER)  # once: same object
     logger = get_run_logger()
     params = params or PreprocessParams()
     settings = get_settings()
