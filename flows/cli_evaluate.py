@@ -20,6 +20,9 @@ def evaluate_command(
     policy: str = typer.Option("trained", "--policy", help="trained | oracle (scripted)"),
     first_seed: int = typer.Option(0, "--first-seed", help="seeds first_seed .. +trials-1"),
     workers: int = typer.Option(1, "--workers", min=1, help="parallel processes"),
+    plan_every: int = typer.Option(
+        1, "--plan-every", min=1, help="control cycles per plan (1 = every cycle, paper G.3)"
+    ),
 ) -> None:
     """Evaluate a trained policy (or the scripted oracle) on the simulated WidowX AI rig."""
     import os
@@ -42,6 +45,7 @@ def evaluate_command(
             policy=policy,
             first_seed=first_seed,
             workers=workers,
+            plan_every=plan_every,
         )
     typer.echo(
         f"evaluation {row['id']}: {row['successes']}/{row['trials']} succeeded "

@@ -78,6 +78,7 @@ def evaluate(
     policy: str = "trained",
     first_seed: int = 0,
     workers: int = 1,
+    plan_every: int = 1,
 ) -> dict:
     """Evaluate a run's policy (or the oracle: policy="oracle") zero-shot on the simulated
     robot; returns the registry row."""
@@ -90,7 +91,12 @@ def evaluate(
         registry.close()
         spec = AgentSpec(kind="trained", run_dir=run.run_dir)
     params = EvalParams(
-        task=task_name, condition=condition, trials=trials, first_seed=first_seed, workers=workers
+        task=task_name,
+        condition=condition,
+        trials=trials,
+        first_seed=first_seed,
+        workers=workers,
+        plan_every=plan_every,
     )
     evaluation_id = new_evaluation_id()
     out_dir = str(settings.path("evals") / evaluation_id)

@@ -310,3 +310,59 @@ def test_oracle_serves_the_bread_through_the_controller(tmp_path):
     topics = read_log(tmp_path / "trial-0000.mcap")
     assert topics["/outcome"][0][1]["success"]
     assert (tmp_path / "trial-0000.mp4").stat().st_size > 0
+
+
+def test_each_condition_changes_one_factor_of_the_nominal_scene():
+    from sim_eval.evaluate import CONDITIONS
+
+    def build(name):
+        layout = sample_layout("serve_bread", np.random.default_rng(1), CONDITIONS[name])
+        return layout, build_robot_model(layout)
+
+    nominal_layout, nominal = build("nominal")
+    camera_layout, camera = build("camera_viewpoint")
+    assert np.linalg.norm(camera.T_world_cam[:3, 3] - nominal.T_world_cam[:3, 3]) > 0.05
+    _, light = build("lighting")
+    assert light.model.light_diffuse[0, 0] < nominal.model.light_diffuse[0, 0]
+    texture_layout, _ = build("table_texture")
+    assert texture_layout.condition.table_texture != nominal_layout.condition.table_texture
+    _, clutter = build("distractors")
+    assert (
+        sum(clutter.model.geom(i).name.startswith("distractor") for i in range(clutter.model.ngeom))
+        == 4
+    )
+    novel_layout, _ = build("novel_object")
+    assert novel_layout.object("croissant").size_m[0] > nominal_layout.object("croissant").size_m[0]
+    # One factor at a time: the same random draw (the plate keeps its depth; its x keeps the
+    # rim-to-bread gap of the bigger bread).
+    assert novel_layout.object("plate").T[1, 3] == nominal_layout.object("plate").T[1, 3]
+    assert np.allclose(camera_layout.object("croissant").T, nominal_layout.object("croissant").T)
+
+
+def test_evals_command_prints_the_registered_evaluations_as_json(data_settings):
+    import json
+
+    from typer.testing import CliRunner
+
+    from flows.cli import app
+    from storage.evaluations import save_evaluation
+    from storage.registry import Registry
+    from storage.registry.models import Evaluation
+
+    registry = Registry.from_settings(data_settings)
+    save_evaluation(
+        registry,
+        Evaluation(
+            id="eval-x", run_id="run-1", policy="trained", task="serve_bread",
+            condition="lighting", seeds=[0], trials_detail=[], trials=1, successes=1,
+            success_rate=1.0, ci_low=0.2, ci_high=1.0, failures={}, out_dir="/x",
+        ),
+    )  # fmt: skip
+    registry.close()
+    result = CliRunner().invoke(app, ["evals", "--json"])
+    assert result.exit_code == 0, result.output
+    (row,) = json.loads(result.stdout)
+    assert {k: row[k] for k in ("id", "run_id", "condition", "trials", "successes")} == {
+        "id": "eval-x", "run_id": "run-1", "condition": "lighting", "trials": 1, "successes": 1,
+    }  # fmt: skip
+    assert row["success_rate"] == 1.0
