@@ -79,21 +79,22 @@ def main() -> None:
 
     torch.set_num_threads(1)  # the cpu-small setting (see tasks/policy/config.py)
     with tempfile.TemporaryDirectory() as tmp:
-        dataset = write_synthetic_dataset(Path(tmp), episodes=8, length=120, val_episodes=1)
+        dataset = write_synthetic_dataset(Path(tmp), episodes=4, length=120, val_episodes=1)
         data = load_policy_data(dataset)
         norm = Normalizer.from_stats(data.stats)
         frames = data.frames("train")[:32]
         raw = make_batch(data, norm, frames, np.random.default_rng(0), AugmentConfig())
         batch = {k: torch.from_numpy(v) for k, v in raw.items()}
-        loader, _ = loader_samples_per_s(dataset, 2, True, batches=30)
-    print(f"policy plan latency, 1 observation, CPU, {torch.get_num_threads()} torch thread(s)")
-    for profile, repeats in (("cpu-small", 10), ("paper", 3)):
-        reuse, reencode = plan_latencies(profile, batch, repeats)
-        print(
-            f"  {profile:9s}: reuse {reuse * 1000:7.1f} ms, re-encode every step "
-            f"{reencode * 1000:7.1f} ms, reuse {reencode / reuse:.2f}x faster (target >= 1.5x)"
-        )
-    train = train_samples_per_s(batch)
+        print(f"policy plan latency, 1 observation, CPU, {torch.get_num_threads()} torch thread")
+        for profile, repeats in (("cpu-small", 5), ("paper", 2)):
+            reuse, reencode = plan_latencies(profile, batch, repeats)
+            print(
+                f"  {profile:9s}: reuse {reuse * 1000:7.1f} ms, re-encode every step "
+                f"{reencode * 1000:7.1f} ms: reuse {reencode / reuse:.2f}x faster (target >= 1.5x)",
+                flush=True,
+            )
+        train = train_samples_per_s(batch)
+        loader, _ = loader_samples_per_s(dataset, 2, True, batches=15)
     print(
         f"loader (2 workers, augmented) {loader:.0f} samples/s vs cpu-small training "
         f"{train:.0f} samples/s: loader {loader / train:.1f}x faster (target > 1x)"
