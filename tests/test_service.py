@@ -23,6 +23,8 @@ import httpx
 import psutil
 import pytest
 import yaml
+from prefect.deployments import run_deployment
+from prefect.settings import PREFECT_API_URL, temporary_settings
 from prefect.utilities.callables import parameter_schema
 
 from flows.deployments import build_deployments
@@ -30,11 +32,26 @@ from flows.retrain import retrain_and_evaluate
 from flows.service_flows import INGEST, NIGHTLY, PREPROCESS, preprocess_task
 from flows.service_settings import ServiceSettings
 from flows.watcher import InboxWatcher, unbuilt_tasks
+from storage.best_runs import best_runs
 from storage.datasets import registered_datasets
+from storage.evaluations import evaluations
 from storage.registry import Recording, Registry
 from tasks.ingest import Upload
 
 ROOT = Path(__file__).parents[1]
+TINY_TRAINING = [  # a policy in seconds: the service is under test here, not the model
+    "model.layers=1",
+    "model.width=32",
+    "model.heads=2",
+    "model.encoder_layers=1",
+    "train.batch_size=8",
+    "train.max_steps=4",
+    "train.checkpoint_every_steps=2",
+    "train.val_max_samples=8",
+    "train.euler_steps=4",
+    "train.warmup_steps=2",
+    "train.num_workers=1",
+]
 HUMANEGO = str(Path(sys.executable).parent / "humanego")
 SERVICE_TIMEOUT_S = 900.0
 
@@ -231,6 +248,23 @@ def test_three_uploads_become_recordings_and_a_dataset_with_no_other_action(
     print(f"3 uploads -> 3 recordings + dataset in {took:.0f} s")
     (nightly,) = [s for s in schedules(service.api, NIGHTLY)]
     assert nightly["schedule"]["cron"] == "0 2 * * *"
+
+    # A manual run of the nightly deployment: trains, evaluates, registers, marks the best.
+    with temporary_settings({PREFECT_API_URL: service.api}):
+        run = run_deployment(
+            NIGHTLY, parameters={"overrides": TINY_TRAINING, "trials": 1}, timeout=900
+        )
+    assert run.state is not None and run.state.is_completed(), run.state
+    registry = Registry(f"sqlite:///{service.data_dir / 'registry.db'}")
+    (best,) = best_runs(registry).values()
+    assert [e.run_id for e in evaluations(registry)] == [best.run_id]
+    registry.close()
+    board = httpx.post(
+        f"{service.api}/artifacts/latest/filter",
+        json={"artifacts": {"key": {"any_": ["leaderboard"]}}},
+        timeout=30,
+    ).json()
+    assert best.run_id in str(board[0]["data"])
     tree = service.stop()
     assert service.process.returncode == 0
     assert not [p.pid for p in tree if p.is_running() and p.status() != psutil.STATUS_ZOMBIE]
@@ -319,6 +353,16 @@ def test_a_service_killed_mid_preprocessing_finishes_from_cached_stages_after_a_
     service.stop()
 
 
+def finished_run(api: str, inbox: str) -> dict | None:
+    """The flow run started with `inbox` as its parameter, once it has finished."""
+    runs = httpx.post(f"{api}/flow_runs/filter", json={}, timeout=30).json()
+    for run in runs:
+        if run["parameters"].get("inbox") == inbox and run["state_type"] in FINAL_STATES:
+            return run
+    return None
+
+
+FINAL_STATES = ("COMPLETED", "FAILED", "CRASHED", "CANCELLED")
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = [
     "--headless",
@@ -349,29 +393,31 @@ def test_the_dashboard_lists_deployments_and_runs_one_started_from_its_form(
             headless=True,
         )
         page = browser.new_page()
+        page.set_viewport_size({"width": 1800, "height": 1000})  # narrower folds the schedule
         page.set_default_timeout(120_000)
         page.goto(f"{ui}/deployments")
-        skip = page.get_by_role("button", name="Skip")
         with contextlib.suppress(sync_api.TimeoutError):  # "Join the Prefect Community"
-            skip.click(timeout=30_000)  # opens on a first visit only
+            page.get_by_role("button", name="Skip").click(timeout=30_000)  # first visit only
         for name in ("ingest", "preprocess", "train", "evaluate", "nightly"):
             sync_api.expect(page.get_by_role("link", name=name, exact=True).first).to_be_visible()
-        sync_api.expect(page.get_by_text("At 02:00 AM every day").first).to_be_visible()
+        schedule = page.get_by_text("At 02:00 AM every day").filter(visible=True).first
+        sync_api.expect(schedule).to_be_visible()
 
         page.get_by_role("link", name="ingest", exact=True).first.click()
-        page.get_by_role("button", name="Run").first.click()
-        page.get_by_text("Custom run").click()
-        page.get_by_label("inbox").fill(str(empty_inbox))
+        page.get_by_role("button", name="Run", exact=True).first.click()
+        page.get_by_role("button", name="Custom run").click()
+        page.get_by_role("button", name="str", exact=True).first.click()  # inbox: str | None
+        page.get_by_role("group").get_by_role("textbox").first.fill(str(empty_inbox))
         page.get_by_role("button", name="Submit").click()
-        page.wait_for_url("**/runs/flow-run/**")
-        sync_api.expect(page.get_by_text("Completed").first).to_be_visible(timeout=300_000)
+        page.wait_for_url("**/deployments/deployment/*?tab=Runs")
+        run = wait_for(lambda: finished_run(service.api, str(empty_inbox)), "the run", 300)
+        assert run["state_type"] == "COMPLETED"
+        page.goto(f"{ui}/runs/flow-run/{run['id']}")
+        sync_api.expect(page.get_by_text("Completed").first).to_be_visible()
+        page.get_by_role("listitem").filter(has_text="Artifacts").first.click()
+        artifact = page.get_by_text("ingest-uploads").filter(visible=True).first
+        sync_api.expect(artifact).to_be_visible()
         browser.close()
-    runs = httpx.post(
-        f"{service.api}/flow_runs/filter",
-        json={"flow_runs": {"state": {"type": {"any_": ["COMPLETED"]}}}},
-        timeout=30,
-    ).json()
-    assert any(r["parameters"].get("inbox") == str(empty_inbox) for r in runs)
     service.stop()
 
 
