@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -366,3 +367,18 @@ def test_evals_command_prints_the_registered_evaluations_as_json(data_settings):
         "id": "eval-x", "run_id": "run-1", "condition": "lighting", "trials": 1, "successes": 1,
     }  # fmt: skip
     assert row["success_rate"] == 1.0
+
+
+@pytest.mark.slow
+def test_evaluate_flow_registers_one_oracle_evaluation(prefect_harness, data_settings):
+    from flows.evaluate import evaluate
+    from storage.evaluations import evaluations
+    from storage.registry import Registry
+
+    row = evaluate(policy="oracle", trials=1, first_seed=1)
+    assert row["trials"] == 1 and row["successes"] == 1 and row["run_id"] == "oracle"
+    registry = Registry.from_settings(data_settings)
+    (stored,) = evaluations(registry)
+    registry.close()
+    detail = stored.as_row()["trials_detail"][0]
+    assert detail["success"] and read_log(Path(detail["mcap"]))["/outcome"]
