@@ -15,7 +15,7 @@ check read them.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np
@@ -68,7 +68,6 @@ class StepTimes:
 
     physics_s: float = 0.0
     render_s: float = 0.0
-    extra: dict[str, float] = field(default_factory=dict)
 
 
 def _rotz(a: float) -> np.ndarray:

@@ -7,6 +7,8 @@ The loop of one trial, at 10 Hz of simulated time (appendix G.3):
     (waypoint, blend, EMA/SLERP, cage, grasp rule) -> hand–eye + IK -> joint targets -> physics
 An agent is a trained policy (`tasks.policy.inference.Policy`, loaded from a run) or the
 scripted oracle (`sim_eval.oracle`), which reads the true object poses and needs no frontend.
+The policy plans every cycle as in the paper; `plan_every` > 1 (a CPU too slow for 10 Hz)
+lets the controller execute the stored trajectory between plans.
 """
 
 from __future__ import annotations
