@@ -36,6 +36,14 @@ def evaluate_command(
         raise typer.BadParameter("expected trained or oracle", param_hint="--policy")
     get_condition(condition)
     settings = get_settings()
+    if policy == "trained":  # a bad run id fails here, before Prefect starts
+        from storage.training_runs import training_run
+
+        registry = Registry.from_settings(settings)
+        try:
+            training_run(registry, run)
+        finally:
+            registry.close()
     with local_prefect(settings):
         row = evaluate(
             run_id=run,

@@ -382,3 +382,13 @@ def test_evaluate_flow_registers_one_oracle_evaluation(prefect_harness, data_set
     registry.close()
     detail = stored.as_row()["trials_detail"][0]
     assert detail["success"] and read_log(Path(detail["mcap"]))["/outcome"]
+
+
+def test_evaluate_command_rejects_an_unknown_run_in_one_line(data_settings):
+    from typer.testing import CliRunner
+
+    from flows.cli import app
+
+    result = CliRunner().invoke(app, ["evaluate", "--run", "run-missing", "--trials", "1"])
+    assert result.exit_code == 1
+    assert "training run 'run-missing': not in the registry" in result.output
