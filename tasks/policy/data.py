@@ -425,19 +425,19 @@ class EpochBatches(torch.utils.data.Dataset):
         return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in batch.items()}
 
 
-def _init_worker(_: int) -> None:
-    cv2.setNumThreads(1)
-    torch.set_num_threads(1)
-
-
 def make_loader(batches: EpochBatches, num_workers: int, start: int = 0):
-    """Batches `start`, `start + 1`, ... of an epoch, decoded in `num_workers` processes."""
+    """Batches `start`, `start + 1`, ... of an epoch, decoded in `num_workers` processes.
+
+    OpenCV's thread pool does not survive fork (a worker that touched it hung): it is cut to
+    one thread here, before the workers fork, so every worker runs its ops single-threaded.
+    """
+    if num_workers:
+        cv2.setNumThreads(1)
     return torch.utils.data.DataLoader(
         batches,
         batch_size=None,
         sampler=range(start, len(batches)),
         num_workers=num_workers,
-        worker_init_fn=_init_worker if num_workers else None,
         prefetch_factor=4 if num_workers else None,
         multiprocessing_context="fork" if num_workers else None,
     )
