@@ -48,7 +48,7 @@ def main() -> None:
     from tests.fixtures.datasets import write_synthetic_dataset
 
     with tempfile.TemporaryDirectory() as tmp:
-        dataset = write_synthetic_dataset(Path(tmp), episodes=10, length=150, val_episodes=1)
+        dataset = write_synthetic_dataset(Path(tmp), episodes=16, length=150, val_episodes=1)
         two, _ = loader_samples_per_s(dataset, 2, True)
         zero, zero_cpu = loader_samples_per_s(dataset, 0, True, batches=20)
         plain, _ = loader_samples_per_s(dataset, 2, False)
