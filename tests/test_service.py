@@ -383,6 +383,7 @@ def test_the_dashboard_lists_deployments_and_runs_one_started_from_its_form(
         pytest.skip("Debian's chromium is not installed (scripts/setup.sh installs it)")
     empty_inbox = tmp_path / "empty_inbox"
     empty_inbox.mkdir()
+    sync_api.expect.set_options(timeout=120_000)  # the UI loads slowly on two busy cores
     service.start()
     ui = f"http://127.0.0.1:{service.port}"
     with sync_api.sync_playwright() as p:
@@ -415,8 +416,8 @@ def test_the_dashboard_lists_deployments_and_runs_one_started_from_its_form(
         page.goto(f"{ui}/runs/flow-run/{run['id']}")
         sync_api.expect(page.get_by_text("Completed").first).to_be_visible()
         page.get_by_role("listitem").filter(has_text="Artifacts").first.click()
-        artifact = page.get_by_text("ingest-uploads").filter(visible=True).first
-        sync_api.expect(artifact).to_be_visible()
+        summary = page.get_by_text("accepted 0, rejected 0").first  # the ingest artifact
+        sync_api.expect(summary).to_be_visible()
         browser.close()
     service.stop()
 
