@@ -354,10 +354,12 @@ def test_a_service_killed_mid_preprocessing_finishes_from_cached_stages_after_a_
 
 
 def finished_run(api: str, inbox: str) -> dict | None:
-    """The flow run started with `inbox` as its parameter, once it has finished."""
+    """The deployment's run started with `inbox` as its parameter (not the ingest subflow it
+    calls with the same parameter), once it has finished."""
     runs = httpx.post(f"{api}/flow_runs/filter", json={}, timeout=30).json()
     for run in runs:
-        if run["parameters"].get("inbox") == inbox and run["state_type"] in FINAL_STATES:
+        started_here = run["deployment_id"] is not None and run["parameters"].get("inbox") == inbox
+        if started_here and run["state_type"] in FINAL_STATES:
             return run
     return None
 
