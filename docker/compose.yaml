@@ -1,7 +1,7 @@
 # HumanEgo at scale: the Prefect server on PostgreSQL, workers serving every deployment, and the
 # inbox watcher, sharing one data volume. See docker/README.md.
-#   docker compose -f docker/compose.yaml up --build --scale worker=2
-name: humanego
+#   docker compose -p humanego -f docker/compose.yaml up --build --scale worker=2
+# (no top-level `name:`, so that Compose v1 clients such as Debian's docker-compose accept it too)
 
 x-humanego: &humanego
   build:

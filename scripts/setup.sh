@@ -5,8 +5,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 # Debian libraries: libusb for open3d, EGL (Mesa) for MuJoCo's offscreen renderer,
-# Chromium for the browser test of the Prefect UI.
-debs=(libusb-1.0-0 libegl1 libegl-mesa0 libgl1-mesa-dri chromium)
+# Chromium for the browser test of the Prefect UI, docker-compose to validate docker/compose.yaml.
+debs=(libusb-1.0-0 libegl1 libegl-mesa0 libgl1-mesa-dri chromium docker-compose)
 missing=()
 for p in "${debs[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

@@ -222,6 +222,19 @@ def test_compose_file_names_server_database_workers_watcher_and_volumes() -> Non
         assert any(v.startswith("data:") for v in compose["services"][name]["volumes"])
 
 
+@pytest.mark.skipif(shutil.which("docker-compose") is None, reason="no docker-compose client")
+def test_compose_config_accepts_the_compose_file() -> None:
+    """`docker-compose config` validates without an engine (scripts/setup.sh installs it)."""
+    result = subprocess.run(
+        ["docker-compose", "-p", "humanego", "-f", str(ROOT / "docker" / "compose.yaml"), "config"],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert result.returncode == 0, result.stderr
+    assert "prefect-server" in result.stdout
+
+
 # --- slow: the real service ------------------------------------------------------------------
 
 
