@@ -15,7 +15,8 @@ from projectaria_tools.core.sensor_data import TimeDomain
 from projectaria_tools.core.stream_id import StreamId
 
 from schemas.errors import InvalidRecordingError
-from schemas.recording import Frame, HandObservations, RecordingMetadata
+from schemas.recording import Frame, RecordingMetadata
+from tasks.recordings.base import MpsBackedRecording
 from tasks.recordings.mps_data import MpsData, native_output_captured
 
 RGB_STREAM_ID = "214-1"
@@ -74,7 +75,7 @@ def _open_provider(vrs_path: Path) -> data_provider.VrsDataProvider:
     return provider
 
 
-class AriaRecording:
+class AriaRecording(MpsBackedRecording):
     """A VRS file and its MPS folder behind the `Recording` protocol."""
 
     def __init__(self, vrs_path: Path, mps_dir: Path | None = None) -> None:
@@ -115,26 +116,6 @@ class AriaRecording:
             synthetic=False,
         )
 
-    @property
-    def metadata(self) -> RecordingMetadata:
-        return self._metadata
-
-    @property
-    def frame_timestamps_ns(self) -> np.ndarray:
-        return self._timestamps_ns
-
-    @property
-    def rgb_calibration(self) -> calibration.CameraCalibration:
-        return self._camera
-
-    @property
-    def T_device_rgb(self) -> np.ndarray:
-        return self._camera.get_transform_device_camera().to_matrix()
-
-    @property
-    def mps(self) -> MpsData:
-        return self._mps
-
     def iter_frames(self, start: int = 0, stop: int | None = None) -> Iterator[Frame]:
         stop = len(self._timestamps_ns) if stop is None else min(stop, len(self._timestamps_ns))
         for index in range(start, stop):
@@ -148,12 +129,3 @@ class AriaRecording:
                 timestamp_ns=int(record.capture_timestamp_ns),
                 image=image.to_numpy_array(),
             )
-
-    def T_world_device(self, timestamps_ns: np.ndarray) -> np.ndarray:
-        return self._mps.T_world_device(timestamps_ns)
-
-    def T_world_rgb(self, timestamps_ns: np.ndarray) -> np.ndarray:
-        return self._mps.T_world_device(timestamps_ns) @ self.T_device_rgb
-
-    def hands(self, timestamps_ns: np.ndarray) -> HandObservations:
-        return self._mps.hands(timestamps_ns)

@@ -19,8 +19,9 @@ from projectaria_tools.core import calibration
 from pydantic import BaseModel, PositiveFloat, PositiveInt, ValidationError
 
 from schemas.errors import InvalidRecordingError
-from schemas.recording import Frame, HandObservations, RecordingMetadata
+from schemas.recording import Frame, RecordingMetadata
 from tasks.recordings.aria import rgb_camera_calibration
+from tasks.recordings.base import MpsBackedRecording
 from tasks.recordings.mps_data import MpsData, native_output_captured
 
 RECORDING_JSON = "recording.json"
@@ -111,7 +112,7 @@ def _read_calibration(path: Path, width: int, height: int) -> calibration.Camera
     return rgb_camera_calibration(device_calibration, width, height, path)
 
 
-class FramesRecording:
+class FramesRecording(MpsBackedRecording):
     """A frames-recording folder behind the `Recording` protocol."""
 
     def __init__(self, folder: Path) -> None:
@@ -164,26 +165,6 @@ class FramesRecording:
                 f"{num_frames} frames ({RGB_TIMESTAMPS_CSV} rows), the video holds {stored_frames}",
             )
 
-    @property
-    def metadata(self) -> RecordingMetadata:
-        return self._metadata
-
-    @property
-    def frame_timestamps_ns(self) -> np.ndarray:
-        return self._timestamps_ns
-
-    @property
-    def rgb_calibration(self) -> calibration.CameraCalibration:
-        return self._camera
-
-    @property
-    def T_device_rgb(self) -> np.ndarray:
-        return self._camera.get_transform_device_camera().to_matrix()
-
-    @property
-    def mps(self) -> MpsData:
-        return self._mps
-
     def iter_frames(self, start: int = 0, stop: int | None = None) -> Iterator[Frame]:
         """Decodes from the first frame and skips to `start`: streaming, never random access."""
         num_frames = len(self._timestamps_ns)
@@ -210,15 +191,6 @@ class FramesRecording:
             raise InvalidRecordingError(
                 self._video, "frames", f"{num_frames} decodable frames, decoded only {index + 1}"
             )
-
-    def T_world_device(self, timestamps_ns: np.ndarray) -> np.ndarray:
-        return self._mps.T_world_device(timestamps_ns)
-
-    def T_world_rgb(self, timestamps_ns: np.ndarray) -> np.ndarray:
-        return self._mps.T_world_device(timestamps_ns) @ self.T_device_rgb
-
-    def hands(self, timestamps_ns: np.ndarray) -> HandObservations:
-        return self._mps.hands(timestamps_ns)
 
 
 # --- writers -----------------------------------------------------------------------------------
