@@ -1,15 +1,18 @@
-"""The `humanego` console command: imports each area's subcommands onto one Typer app."""
+"""The `humanego` console command: one Typer app; each `flows/cli_*.py` module adds its subcommands.
 
-import flows.cli_bench
-import flows.cli_evaluate
-import flows.cli_ingest
-import flows.cli_preprocess
-import flows.cli_serve
-import flows.cli_synth
-import flows.cli_train  # noqa: F401
+Importing a module registers its subcommands on `app` (see flows/cli_app.py): bench; evaluate,
+evals; ingest, recordings; preprocess, datasets; serve, watch; synth, preview; train, runs.
+"""
+
+from flows import (  # noqa: F401
+    cli_bench,
+    cli_evaluate,
+    cli_ingest,
+    cli_preprocess,
+    cli_serve,
+    cli_synth,
+    cli_train,
+)
 from flows.cli_app import app
-
-# Each module registers its subcommands on `app` when imported.
-# (ingest/recordings, synth/preview, preprocess/datasets, train/runs, evaluate/evals, serve, bench)
 
 __all__ = ["app"]
