@@ -163,6 +163,22 @@ def test_plate_inpainting_restores_a_sharp_table_seen_from_another_viewpoint(tab
     np.testing.assert_array_equal(out[~mask], with_arm[~mask])
 
 
+def test_plate_inpainting_fills_a_mask_larger_than_one_opencv_remap_row(table_views):
+    # A robot arm near the camera covers half the frame: more pixels than remap's 32767 limit.
+    mask = np.zeros((HEIGHT, WIDTH), bool)
+    mask[:, : WIDTH * 3 // 4] = True
+    assert mask.sum() > 32767
+    plate = BackgroundPlate(
+        table_views["plate_image"], np.ones((HEIGHT, WIDTH), bool), table_views["plate_view"]
+    )
+    covered = table_views["background"].copy()
+    covered[mask] = (40, 40, 40)
+    out = PlateInpainter([plate], TABLE, InpaintParams()).inpaint(
+        covered, mask, table_views["view"]
+    )
+    assert _masked_mae(out, table_views["background"], mask) <= 20
+
+
 def test_memory_and_forgetting_leave_no_ghost_of_a_moved_object(table_views):
     view, background = table_views["view"], table_views["background"]
     covering = hand_landmarks_cam(default_hand_pose(0.0), 0.3)

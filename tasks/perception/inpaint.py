@@ -152,6 +152,26 @@ def _shrink(valid: np.ndarray) -> np.ndarray:
     return cv2.erode(valid.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
 
 
+_REMAP_COLS = 4096  # OpenCV's remap needs every map side below SHRT_MAX (32767)
+
+
+def _remap_points(image: np.ndarray, src_uv: np.ndarray, interpolation: int) -> np.ndarray:
+    """Sample `image` at M source pixels `src_uv` (M, 2): (M, ...) values, 0 outside the image.
+
+    The points are laid out as rows of `_REMAP_COLS`, since a mask can hold more pixels than
+    one remap row may (a robot arm close to the camera covers half of a 240x320 frame).
+    """
+    m = len(src_uv)
+    rows = max(1, -(-m // _REMAP_COLS))
+    grid = np.full((rows * _REMAP_COLS, 2), -1e4, np.float32)
+    grid[:m] = src_uv
+    grid = grid.reshape(rows, _REMAP_COLS, 2)
+    out = cv2.remap(
+        image, grid[..., 0], grid[..., 1], interpolation, borderMode=cv2.BORDER_CONSTANT
+    )
+    return out.reshape(rows * _REMAP_COLS, *image.shape[2:])[:m]
+
+
 class PlateInpainter:
     """Fill the mask from what the camera saw of the table without the hand.
 
@@ -201,12 +221,9 @@ class PlateInpainter:
         proj = points_plate @ plate.view.K.T
         src = (proj[:, :2] / np.where(ok, proj[:, 2], 1.0)[:, None]).astype(np.float32)
         src[~ok] = -1e4
-        map_u, map_v = src[None, :, 0], src[None, :, 1]
-        colours = cv2.remap(plate.image, map_u, map_v, cv2.INTER_LINEAR, cv2.BORDER_CONSTANT)
-        valid = cv2.remap(
-            plate.valid.astype(np.uint8), map_u, map_v, cv2.INTER_NEAREST, cv2.BORDER_CONSTANT
-        )
-        return colours[0], ok & (valid[0] > 0)
+        colours = _remap_points(plate.image, src, cv2.INTER_LINEAR)
+        valid = _remap_points(plate.valid.astype(np.uint8), src, cv2.INTER_NEAREST)
+        return colours, ok & (valid > 0)
 
     def _remember(self, image: np.ndarray, mask: np.ndarray, view: CameraView) -> None:
         """Write this frame's unmasked pixels into the memory, kept in one fixed view so that
