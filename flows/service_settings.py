@@ -8,10 +8,9 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field, ValidationError
+from pydantic import Field
 
-from schemas.errors import HumanEgoError
-from storage.settings import Settings
+from storage.settings import Settings, load_settings
 
 TaskRunnerName = Literal["threads", "dask", "ray"]
 
@@ -44,12 +43,4 @@ class ServiceSettings(Settings):
 
 def get_service_settings() -> ServiceSettings:
     """The service settings as the environment says now; a bad value is one line."""
-    try:
-        return ServiceSettings()
-    except ValidationError as error:
-        first = error.errors()[0]
-        name = ".".join(str(part) for part in first["loc"])
-        raise HumanEgoError(
-            f"HUMANEGO_{name.upper()} (or {name} in the config file): {first['msg']}, "
-            f"got {first.get('input')!r}"
-        ) from None
+    return load_settings(ServiceSettings)

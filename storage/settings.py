@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 from functools import cached_property
 from pathlib import Path
+from typing import TypeVar
 
 from pydantic import Field, ValidationError
 from pydantic_settings import (
@@ -76,13 +77,16 @@ class Settings(BaseSettings):
         return folder
 
 
-def get_settings() -> Settings:
-    """Settings as the environment says now (no caching: tests change the environment).
+S = TypeVar("S", bound="Settings")
+
+
+def load_settings(settings_cls: type[S]) -> S:
+    """`settings_cls` as the environment says now (no caching: tests change the environment).
 
     A bad value is a user's mistake: one line naming the variable, not a validation dump.
     """
     try:
-        return Settings()
+        return settings_cls()
     except ValidationError as error:
         first = error.errors()[0]
         name = ".".join(str(part) for part in first["loc"])
@@ -90,3 +94,7 @@ def get_settings() -> Settings:
             f"HUMANEGO_{name.upper()} (or {name} in the config file): {first['msg']}, "
             f"got {first.get('input')!r}"
         ) from None
+
+
+def get_settings() -> Settings:
+    return load_settings(Settings)
