@@ -18,7 +18,7 @@ from pydantic import BaseModel, Field
 from schemas.errors import HumanEgoError, NotFoundError
 from schemas.task_specs import get_task_spec
 from storage.artefacts import ArtefactStore
-from storage.datasets import open_dataset, register_dataset
+from storage.datasets import open_stored_dataset, register_dataset
 from storage.registry import Registry
 from storage.registry.models import Recording
 from storage.settings import get_settings
@@ -161,8 +161,9 @@ def preprocess(
         if not keys:
             return PreprocessSummary(task=task_name, failures=failures)
 
+        datasets = settings.store("datasets")
         build = dataset_task.with_options(
-            result_storage=settings.path("datasets"), persist_result=True
+            result_storage=datasets.result_storage(), persist_result=True
         )
         dataset_id = build(
             task_name,
@@ -171,7 +172,7 @@ def preprocess(
             params.model_dump(mode="json"),
             params.dataset,
         )
-        dataset = open_dataset(settings.path("datasets") / dataset_id)
+        dataset = open_stored_dataset(datasets, dataset_id)
         register_dataset(registry, dataset)
         logger.info(
             "dataset %s: %d episodes, %d frames from %d recordings (%d left out)",
@@ -184,7 +185,7 @@ def preprocess(
         return PreprocessSummary(
             task=task_name,
             dataset_id=dataset_id,
-            dataset_path=str(dataset.path),
+            dataset_path=dataset.uri,
             episodes=dataset.info.num_episodes,
             frames=dataset.info.num_frames,
             recordings=sorted(keys),

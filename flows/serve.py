@@ -26,6 +26,7 @@ import psutil
 
 from flows.service_settings import ServiceSettings
 from schemas.errors import HumanEgoError
+from storage.location import absolute
 
 log = logging.getLogger(__name__)
 SERVER_START_TIMEOUT_S = 240.0  # two busy cores: the server's first start migrates its database
@@ -44,7 +45,8 @@ def prefect_env(settings: ServiceSettings) -> dict[str, str]:
         PREFECT_SERVER_API_PORT=str(settings.port),
         PREFECT_SERVER_ANALYTICS_ENABLED="false",
         PREFECT_UI_API_URL=settings.api_url,
-        HUMANEGO_DATA_DIR=str(settings.data_dir.resolve()),
+        HUMANEGO_DATA_DIR=absolute(settings.data_dir),
+        HUMANEGO_LOCAL_DIR=str(settings.local_root.resolve()),
     )
     return env
 

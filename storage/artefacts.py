@@ -2,18 +2,17 @@
 
 An artefact key is the sha256 of the stage's name and version, its input artefact keys and its
 parameters. Artefacts live under `<data_dir>/artefacts/<stage>/<key>/` and appear there only
-once complete: a stage writes into a hidden temporary folder that is renamed into place. The
-Prefect result record of a stage task lives inside its artefact folder, so a cache hit always
-has its artefact, and deleting an artefact folder makes that stage (and nothing else) rerun.
+once complete: a stage writes into a hidden temporary folder that is published whole (renamed
+into place, or uploaded to an object store: storage/location.py). The Prefect result record of
+a stage task lives inside its artefact folder, so a cache hit always has its artefact, and
+deleting an artefact folder makes that stage (and nothing else) rerun.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import os
 import shutil
-import tempfile
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -24,6 +23,7 @@ from prefect.cache_policies import CachePolicy
 from prefect.context import TaskRunContext
 from pydantic import BaseModel
 
+from storage.location import LocalFolder, Location
 from storage.settings import Settings, get_settings
 
 PREFECT_RECORD = "prefect_result.json"
@@ -88,18 +88,19 @@ class ArtefactCachePolicy(CachePolicy):
 class ArtefactStore:
     """`<root>/<stage>/<key>/` folders, written atomically and never modified afterwards."""
 
-    def __init__(self, root: Path) -> None:
-        self.root = Path(root)
+    def __init__(self, root: Path | Location) -> None:
+        self.location = root if isinstance(root, Location) else LocalFolder(Path(root))
 
     @classmethod
     def from_settings(cls, settings: Settings | None = None) -> ArtefactStore:
-        return cls((settings or get_settings()).path("artefacts"))
+        return cls((settings or get_settings()).store("artefacts"))
 
     def path(self, stage: str, key: str) -> Path:
-        return self.root / stage / key
+        """The local folder of a finished artefact (a cached copy when the store is remote)."""
+        return self.location.fetch(stage, key)
 
     def exists(self, stage: str, key: str) -> bool:
-        return self.path(stage, key).is_dir()
+        return self.location.complete(stage, key)
 
     @contextmanager
     def write(self, stage: str, key: str) -> Iterator[Path]:
@@ -108,21 +109,15 @@ class ArtefactStore:
         On an exception the temporary folder is removed. When another writer finished the same
         key first, its (identical, content-addressed) artefact is kept and ours is dropped.
         """
-        final = self.path(stage, key)
-        final.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{key[:16]}.", suffix=".tmp", dir=final.parent))
+        tmp = self.location.new_folder(stage, key)
         try:
             yield tmp
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
-        try:
-            os.rename(tmp, final)
-        except OSError:
-            if not final.is_dir():
-                raise
+        if not self.location.publish(tmp, stage, key):
             shutil.rmtree(tmp, ignore_errors=True)
 
     def bind(self, task: Any) -> Any:
         """The Prefect task with its result records stored in this store (beside the artefacts)."""
-        return task.with_options(result_storage=self.root, persist_result=True)
+        return task.with_options(result_storage=self.location.result_storage(), persist_result=True)

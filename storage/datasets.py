@@ -2,18 +2,17 @@
 
 `DatasetWriter` streams one episode at a time into `frames/part-*.parquet` inside a hidden
 temporary folder, accumulates the normalisation statistics on the way, and at `finish` writes
-`episodes.parquet`, `stats.json` and `dataset.json` and renames the folder into
-`datasets/<dataset_id>/`. A dataset is immutable afterwards: finishing an id that already exists
-keeps the existing one. `open_dataset` checks every Parquet file against the schemas in
-`schemas/dataset.py` before anything reads a row.
+`episodes.parquet`, `stats.json` and `dataset.json` and publishes the folder whole as
+`datasets/<dataset_id>/` (a rename, or an upload to an object store: storage/location.py).
+A dataset is immutable afterwards: finishing an id that already exists keeps the existing one.
+`open_dataset` checks every Parquet file against the schemas in `schemas/dataset.py` before
+anything reads a row.
 """
 
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import tempfile
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -43,8 +42,10 @@ from schemas.constants import (
 from schemas.dataset import EPISODE_SCHEMA, FRAME_SCHEMA, DatasetInfo, FeatureInfo, check_schema
 from schemas.errors import HumanEgoError, NotFoundError
 from storage.artefacts import PREFECT_RECORD, artefact_key
+from storage.location import LocalFolder, Location
 from storage.registry import Registry
 from storage.registry.models import Dataset as DatasetRow
+from storage.settings import get_settings
 
 DATASET_VERSION = "1"
 
@@ -226,18 +227,15 @@ class DatasetWriter:
 
     def __init__(
         self,
-        datasets_dir: Path,
+        datasets: Path | Location,
         dataset_id: str,
         rows_per_part: int = 4096,
         rows_per_group: int = 512,
         max_stats_sample_rows: int = 100_000,
     ) -> None:
-        self.final = Path(datasets_dir) / dataset_id
-        self.final.parent.mkdir(parents=True, exist_ok=True)
+        self.location = datasets if isinstance(datasets, Location) else LocalFolder(Path(datasets))
         self.dataset_id = dataset_id
-        self.tmp = Path(
-            tempfile.mkdtemp(prefix=f".{dataset_id}.", suffix=".tmp", dir=self.final.parent)
-        )
+        self.tmp = self.location.new_folder(dataset_id)
         (self.tmp / "frames").mkdir()
         self.rows_per_part = rows_per_part
         self.rows_per_group = rows_per_group
@@ -336,7 +334,10 @@ class DatasetWriter:
         stage_params: Mapping[str, dict],
         fps: float,
     ) -> Path:
-        """Write episodes, stats and dataset.json, then make the dataset visible at once."""
+        """Write episodes, stats and dataset.json, then make the dataset visible at once.
+
+        Returns its local folder (the cached copy when the store is an object store).
+        """
         self._close_part()
         if not self._episodes:
             self.abort()
@@ -358,13 +359,9 @@ class DatasetWriter:
             features=FEATURES,
         )
         (self.tmp / "dataset.json").write_text(info.model_dump_json(indent=2))
-        try:
-            os.rename(self.tmp, self.final)
-        except OSError:
-            if not (self.final / "dataset.json").is_file():
-                raise
+        if not self.location.publish(self.tmp, self.dataset_id):
             self.abort()  # the same content-addressed dataset exists already: keep it
-        return self.final
+        return self.location.fetch(self.dataset_id)
 
     def abort(self) -> None:
         self._close_part()
@@ -382,11 +379,12 @@ class DatasetWriter:
 class Dataset:
     """An opened dataset: its metadata in memory, its frames as a lazy pyarrow dataset."""
 
-    path: Path
+    path: Path  # a local folder (a cached copy when the data dir is an object store)
     info: DatasetInfo
     stats: dict[str, dict[str, np.ndarray]]  # feature -> stat name -> array of the feature shape
     episodes: pa.Table
     frames: pads.Dataset
+    uri: str  # where the registry finds it: the resolved path, or the object-store URL
 
     def split_episodes(self, split: str) -> list[int]:
         """Episode indices of one split ("train" | "val")."""
@@ -400,8 +398,11 @@ class Dataset:
         ]
 
 
-def open_dataset(path: Path | str) -> Dataset:
-    """Open a dataset folder, failing loudly on a missing file or a column off the contract."""
+def open_dataset(path: Path | str, uri: str | None = None) -> Dataset:
+    """Open a local dataset folder, failing loudly on a missing file or a column off the contract.
+
+    `uri` names a copy's origin (an object-store URL); by default the folder itself.
+    """
     path = Path(path)
     info_path = path / "dataset.json"
     if not info_path.is_file():
@@ -423,7 +424,19 @@ def open_dataset(path: Path | str) -> Dataset:
     frames = pads.dataset([str(p) for p in parts], schema=FRAME_SCHEMA, format="parquet")
     if frames.count_rows() != info.num_frames:
         raise HumanEgoError(f"{path}: frames: expected {info.num_frames} rows per dataset.json")
-    return Dataset(path=path, info=info, stats=stats, episodes=episodes, frames=frames)
+    return Dataset(
+        path=path,
+        info=info,
+        stats=stats,
+        episodes=episodes,
+        frames=frames,
+        uri=uri or str(path.resolve()),
+    )
+
+
+def open_stored_dataset(datasets: Location, dataset_id: str) -> Dataset:
+    """Open a dataset of the datasets store by its id (read through the cache when remote)."""
+    return open_dataset(datasets.fetch(dataset_id), uri=datasets.url(dataset_id))
 
 
 def register_dataset(registry: Registry, dataset: Dataset) -> None:
@@ -432,7 +445,7 @@ def register_dataset(registry: Registry, dataset: Dataset) -> None:
     row = DatasetRow(
         id=info.id,
         task=info.task,
-        path=str(dataset.path.resolve()),
+        path=dataset.uri,
         episodes=info.num_episodes,
         frames=info.num_frames,
         recording_ids=list(info.source_recordings),
@@ -453,11 +466,14 @@ def registered_datasets(registry: Registry, task: str | None = None) -> list[Dat
 
 
 def open_registered_dataset(registry: Registry, dataset_id: str) -> Dataset:
-    """Open a dataset by its registry id (what `humanego train --dataset ID` resolves)."""
+    """Open a dataset by its registry id (what `humanego train --dataset ID` resolves).
+
+    A dataset in an object store is read from this machine's cached copy of it.
+    """
     with registry.transaction() as session:
         row = session.get(DatasetRow, dataset_id)
     if row is None:
         raise NotFoundError(
             f"dataset {dataset_id!r}: not in the registry (see `humanego datasets`)"
         )
-    return open_dataset(row.path)
+    return open_dataset(get_settings().store("datasets").local_path(row.path), uri=row.path)

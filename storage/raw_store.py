@@ -132,19 +132,6 @@ def _remove(path: Path) -> None:
         path.unlink()
 
 
-def store_raw(staging: Path, raw_root: Path, recording_id: str) -> Path | None:
-    """Rename a complete staging folder to `raw/<id>/`; None if that id is already stored."""
-    raw_root.mkdir(parents=True, exist_ok=True)
-    target = raw_root / recording_id
-    try:
-        os.rename(staging, target)  # refuses a non-empty target: the first writer wins
-    except OSError as error:
-        if error.errno in (errno.ENOTEMPTY, errno.EEXIST):
-            return None
-        raise
-    return target
-
-
 def quarantine(staging: Path, quarantine_root: Path, name: str, error: dict[str, Any]) -> Path:
     """Write `error.json` into the staging folder and rename it to `quarantine/<UTC>-<name>/`."""
     now = datetime.now(UTC)

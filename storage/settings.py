@@ -7,11 +7,12 @@ when present; environment variables win over the file.
 from __future__ import annotations
 
 import os
+import tempfile
 from functools import cached_property
 from pathlib import Path
 from typing import TypeVar
 
-from pydantic import Field, ValidationError
+from pydantic import Field, ValidationError, field_validator
 from pydantic_settings import (
     BaseSettings,
     PydanticBaseSettingsSource,
@@ -20,6 +21,7 @@ from pydantic_settings import (
 )
 
 from schemas.errors import HumanEgoError
+from storage.location import Location, check_data_dir, is_url, store_location
 
 
 def _config_file() -> Path | None:
@@ -35,8 +37,21 @@ def _config_file() -> Path | None:
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="HUMANEGO_", extra="ignore")
 
-    data_dir: Path = Field(Path("data"), description="raw/, quarantine/, artefacts/, ... live here")
-    inbox: Path | None = Field(None, description="upload folder; default <data_dir>/inbox")
+    data_dir: str = Field(
+        "data",
+        description="raw/, artefacts/, datasets/ (and by default the local folders): a folder, "
+        "or an fsspec URL (s3://bucket/prefix) that workers on several machines share",
+    )
+    local_dir: Path | None = Field(
+        None,
+        description="this machine's folders: inbox/, ingesting/, quarantine/, prefect/, runs/, "
+        "evals/, registry.db; default the data dir, or ./data when the data dir is a URL",
+    )
+    cache_dir: Path = Field(
+        Path(tempfile.gettempdir()) / "humanego-cache",
+        description="local copies of an object-store data dir's folders, for readers of files",
+    )
+    inbox: Path | None = Field(None, description="upload folder; default <local_dir>/inbox")
     database_url: str | None = Field(
         None, description="SQLAlchemy URL of the run registry; default SQLite in the data dir"
     )
@@ -60,21 +75,42 @@ class Settings(BaseSettings):
             sources.append(TomlConfigSettingsSource(settings_cls, toml_file=config))
         return tuple(sources)
 
+    @field_validator("data_dir")
+    @classmethod
+    def _path_or_fsspec_url(cls, value: str) -> str:
+        return check_data_dir(value)
+
+    @cached_property
+    def local_root(self) -> Path:
+        if self.local_dir is not None:
+            return self.local_dir
+        return Path("data") if is_url(self.data_dir) else Path(self.data_dir)
+
     @cached_property
     def inbox_dir(self) -> Path:
-        return self.inbox if self.inbox is not None else self.data_dir / "inbox"
+        return self.inbox if self.inbox is not None else self.local_root / "inbox"
 
     @cached_property
     def registry_url(self) -> str:
         if self.database_url:
             return self.database_url
-        return f"sqlite:///{(self.data_dir / 'registry.db').resolve()}"
+        if is_url(self.data_dir):
+            raise HumanEgoError(
+                f"HUMANEGO_DATA_DIR={self.data_dir}: an object-store data dir needs "
+                "HUMANEGO_DATABASE_URL (a PostgreSQL registry every machine reaches); "
+                "the default SQLite registry is a local file"
+            )
+        return f"sqlite:///{(self.local_root / 'registry.db').resolve()}"
 
     def path(self, name: str) -> Path:
-        """A data-dir subfolder (raw, quarantine, artefacts, datasets, runs, evals), created."""
-        folder = self.data_dir / name
+        """A local subfolder (ingesting, quarantine, prefect, runs, evals), created."""
+        folder = self.local_root / name
         folder.mkdir(parents=True, exist_ok=True)
         return folder
+
+    def store(self, name: str) -> Location:
+        """A shared store (raw, artefacts, datasets): a data-dir folder or a prefix of its URL."""
+        return store_location(self.data_dir, name, self.cache_dir)
 
 
 S = TypeVar("S", bound="Settings")

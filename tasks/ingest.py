@@ -2,7 +2,8 @@
 rejections, each registered once (DESIGN.md 4.1, 7; issue 2).
 
 Per upload, under an exclusive claim: hash -> known? -> gather into a staging folder ->
-validate -> rename to `raw/<sha256>/` (or `quarantine/<time>-<name>/`) -> register.
+validate -> publish to `raw/<sha256>/` (a rename, or an upload to an object-store data dir;
+storage/location.py) or rename to `quarantine/<time>-<name>/` -> register.
 
 Claims: a `flock` on `ingesting/<task>/<name>.lock`. Any number of threads or processes may
 scan the same inbox; only the holder of an upload's lock touches it, and a lock dies with its
@@ -33,7 +34,6 @@ from storage.raw_store import (
     quarantine,
     remove_partials,
     sanitise_name,
-    store_raw,
     write_json_atomic,
 )
 from storage.registry import Recording, Registry
@@ -287,6 +287,7 @@ def ingest_upload(upload: Upload, settings: Settings, registry: Registry) -> Ing
         except (InvalidRecordingError, UnknownTaskError) as error:
             _gather(locate(upload, staging), staging)
             return _reject(upload, staging, recording_id, error, settings, registry)
+        raw = settings.store("raw")
         row = Recording(
             id=recording_id,
             task=upload.task,
@@ -297,11 +298,11 @@ def ingest_upload(upload: Upload, settings: Settings, registry: Registry) -> Ing
             duration_s=summary.duration_s,
             error=None,
             original_name=upload.name,
-            raw_path=str(settings.path("raw") / recording_id / check_kind(upload, staging).name),
+            raw_path=raw.url(recording_id, check_kind(upload, staging).name),
             created_at=utc_now(),
         )
         write_json_atomic(staging / INGEST_JSON, row.as_row())
-        if store_raw(staging, settings.path("raw"), recording_id) is None:
+        if not raw.publish(staging, recording_id):  # the first writer of an id wins
             (staging / INGEST_JSON).unlink()
             _give_back(upload, staging)  # the same content won a race under another name
             return result.model_copy(update={"outcome": "duplicate", "recording_id": recording_id})
@@ -362,21 +363,25 @@ def _reject(
 def reconcile(settings: Settings, registry: Registry) -> int:
     """Register stored or quarantined uploads that a killed run moved but did not register."""
     known = registry.recording_ids()
-    added = 0
-    for folder, sidecar in [
-        *((p, p / INGEST_JSON) for p in settings.path("raw").iterdir()),
-        *((p, p / "error.json") for p in settings.path("quarantine").iterdir()),
-    ]:
-        if not sidecar.is_file():
+    raw = settings.store("raw")
+    columns = [c.key for c in Recording.__table__.columns if c.key != "created_at"]
+    rows = [  # a raw folder is named by its id: one listing, and only unknown ones are read
+        Recording(
+            **{
+                k: v
+                for k, v in json.loads(raw.read_text(name, INGEST_JSON)).items()
+                if k in columns
+            }
+        )
+        for name in raw.folders()
+        if name not in known and raw.complete(name) and raw.exists(name, INGEST_JSON)
+    ]
+    for folder in settings.path("quarantine").iterdir():
+        if not (folder / "error.json").is_file():
             continue
-        details = json.loads(sidecar.read_text())
-        if details["id"] in known:
-            continue
-        if sidecar.name == INGEST_JSON:
-            columns = (c.key for c in Recording.__table__.columns if c.key != "created_at")
-            row = Recording(**{key: details[key] for key in columns if key in details})
-        else:
-            row = Recording(
+        details = json.loads((folder / "error.json").read_text())
+        rows.append(
+            Recording(
                 id=details["id"],
                 task=details["task"],
                 status="rejected",
@@ -384,6 +389,11 @@ def reconcile(settings: Settings, registry: Registry) -> int:
                 original_name=details["original_name"],
                 raw_path=str(folder),
             )
+        )
+    added = 0
+    for row in rows:
+        if row.id in known:
+            continue
         registry.save_recording(row)
         known.add(row.id)
         added += 1

@@ -109,7 +109,9 @@ def decode_task(recording_id: str, recording_path: str, params: DecodeParams) ->
     return _build(
         DECODE,
         key,
-        lambda folder: write_decoded(open_recording(Path(recording_path)), params, folder),
+        lambda folder: write_decoded(
+            open_recording(get_settings().store("raw").local_path(recording_path)), params, folder
+        ),
     )
 
 
@@ -342,14 +344,14 @@ def dataset_task(
     `recording_keys` maps each recording to its last stage's (visual) key, which determines
     everything else; `stage_keys` holds every stage's key per recording.
     """
-    datasets_dir = get_settings().path("datasets")
+    datasets = get_settings().store("datasets")
     ds_id = dataset_id(task_name, recording_keys, params)
-    if (datasets_dir / ds_id / "dataset.json").is_file():
+    if datasets.complete(ds_id):
         log.info("dataset %s exists, reused", ds_id)
         return ds_id
     splits = split_recordings(list(recording_keys), params.split)
     frame_dt_ns: list[np.ndarray] = []
-    with DatasetWriter(datasets_dir, ds_id) as writer:
+    with DatasetWriter(datasets, ds_id) as writer:
         for recording_id in sorted(recording_keys):
             keys = stage_keys[recording_id]
             decoded = load_decoded(keys[DECODE.name])

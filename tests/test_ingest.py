@@ -175,7 +175,7 @@ def test_valid_aria_upload_is_stored_under_its_sha256_and_registered(
     assert row is not None
     assert (row.task, row.status, row.kind, row.frames) == (TASK, "accepted", "aria", 8)
     assert row.duration_s == pytest.approx(0.35, abs=0.01)
-    stored = data_settings.data_dir / "raw" / expected_id
+    stored = Path(data_settings.local_root) / "raw" / expected_id
     assert Path(row.raw_path) == stored / "recording.vrs"
     assert hash_upload(_aria_entries(stored)) == expected_id
     assert _snapshot(stored / "mps_recording_vrs") == _snapshot(aria_upload / "mps_recording_vrs")
@@ -189,12 +189,12 @@ def test_second_ingest_changes_nothing(
     _ingest_all(data_settings)
     rows = [r.as_row() for r in registry_of.recordings()]
     tree = sorted(
-        p.as_posix() for p in data_settings.data_dir.rglob("*") if "prefect" not in p.parts
+        p.as_posix() for p in data_settings.local_root.rglob("*") if "prefect" not in p.parts
     )
     assert _ingest_all(data_settings) == []
     assert [r.as_row() for r in registry_of.recordings()] == rows
     assert tree == sorted(
-        p.as_posix() for p in data_settings.data_dir.rglob("*") if "prefect" not in p.parts
+        p.as_posix() for p in data_settings.local_root.rglob("*") if "prefect" not in p.parts
     )
 
 
@@ -300,7 +300,7 @@ def test_bad_upload_is_quarantined_unchanged_with_its_reason(
     assert result.error is not None and case.message in result.error
     assert "\n" not in result.error and "Traceback" not in result.error
     assert "ingesting" not in result.error  # names the file where the user put it
-    [quarantined] = (data_settings.data_dir / "quarantine").iterdir()
+    [quarantined] = (data_settings.local_root / "quarantine").iterdir()
     content = _snapshot(quarantined)
     details = json.loads(content.pop("error.json"))
     prefix = f"{case.name}/" if case.kind == "frames" else ""
@@ -330,7 +330,7 @@ def test_stray_file_is_rejected_as_no_known_layout(
     [result] = _ingest_all(data_settings)
     assert result.outcome == "rejected"
     assert "notes.txt: upload: an Aria pair" in (result.error or "")
-    [quarantined] = (data_settings.data_dir / "quarantine").iterdir()
+    [quarantined] = (data_settings.local_root / "quarantine").iterdir()
     assert (quarantined / "notes.txt").read_text() == "the croissant was stale"
 
 
@@ -349,7 +349,7 @@ def test_link_out_of_the_inbox_is_refused_and_not_followed(
         result.error or ""
     )
     assert secret.read_text() == '{"private": true}'
-    [quarantined] = (data_settings.data_dir / "quarantine").iterdir()
+    [quarantined] = (data_settings.local_root / "quarantine").iterdir()
     moved = quarantined / "mps_recording_vrs" / "slam" / "summary.json"
     assert moved.is_symlink() and os.readlink(moved) == str(secret)
 
@@ -389,8 +389,8 @@ def test_upload_half_moved_by_a_killed_run_is_finished_by_the_next(
     [result] = _ingest_all(data_settings)
     assert result.outcome == "accepted"
     assert result.recording_id == hash_upload(_aria_entries(aria_upload))
-    assert list((data_settings.data_dir / STAGING / TASK).iterdir()) == []
-    stored = data_settings.data_dir / "raw" / (result.recording_id or "")
+    assert list((data_settings.local_root / STAGING / TASK).iterdir()) == []
+    stored = Path(data_settings.local_root) / "raw" / (result.recording_id or "")
     assert sorted(p.name for p in stored.iterdir()) == [
         "ingest.json",
         "mps_recording_vrs",
@@ -499,7 +499,7 @@ def test_two_ingest_processes_register_each_upload_exactly_once(
     assert sorted(accepted) == sorted({*accepted}) and len(accepted) == count
     rows = registry.recordings()
     assert len(rows) == count and all(r.status == "accepted" for r in rows)
-    assert len(list((data_settings.data_dir / "raw").iterdir())) == count
+    assert len(list((Path(data_settings.local_root) / "raw").iterdir())) == count
     # One copy of the duplicated content stays in the inbox: the one processed second.
     left = sorted(p.name for p in task_inbox.iterdir())
     assert left in (["mps_take0_vrs", "take0.vrs"], ["mps_take0b_vrs", "take0b.vrs"])

@@ -125,7 +125,7 @@ def test_sqlite_registry_runs_in_wal_mode(sqlite_registry: Registry) -> None:
 def test_default_registry_is_sqlite_in_the_data_dir(data_settings: Settings) -> None:
     registry = Registry.from_settings(data_settings)
     assert registry.engine.dialect.name == "sqlite"
-    assert (data_settings.data_dir / "registry.db").exists()
+    assert (data_settings.local_root / "registry.db").exists()
 
 
 def test_database_url_setting_selects_postgresql(

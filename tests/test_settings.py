@@ -34,7 +34,7 @@ def test_environment_variables_set_each_setting(
     monkeypatch.setenv("HUMANEGO_DATABASE_URL", "postgresql+psycopg://u@db/humanego")
     monkeypatch.setenv("HUMANEGO_UPLOAD_QUIET_S", "2.5")
     settings = Settings()
-    assert settings.data_dir == tmp_path / "d"
+    assert settings.data_dir == str(tmp_path / "d")
     assert settings.inbox_dir == tmp_path / "uploads"
     assert settings.registry_url == "postgresql+psycopg://u@db/humanego"
     assert settings.upload_quiet_s == 2.5
@@ -46,9 +46,9 @@ def test_config_file_is_read_and_environment_wins(
     config = tmp_path / "lab.toml"
     config.write_text('data_dir = "/srv/humanego"\nupload_quiet_s = 30\n')
     monkeypatch.setenv("HUMANEGO_CONFIG", str(config))
-    assert Settings().data_dir == Path("/srv/humanego")
+    assert Settings().data_dir == "/srv/humanego"
     monkeypatch.setenv("HUMANEGO_UPLOAD_QUIET_S", "1")
-    assert (Settings().upload_quiet_s, Settings().data_dir) == (1.0, Path("/srv/humanego"))
+    assert (Settings().upload_quiet_s, Settings().data_dir) == (1.0, "/srv/humanego")
 
 
 def test_humanego_toml_in_the_working_directory_is_the_default_config(tmp_path: Path) -> None:
