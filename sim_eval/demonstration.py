@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from pydantic import BaseModel
+from pydantic import BaseModel, model_validator
 from scipy.interpolate import PchipInterpolator
 from scipy.spatial.transform import Rotation, Slerp
 
@@ -21,6 +21,7 @@ from schemas.errors import UnknownTaskError
 from schemas.geometry import gram_schmidt, invert_T, make_T, transform_points
 from sim_eval.human import landmarks_world, opening_for_tip_distance, pinch_frame_local
 from sim_eval.scenes import PLATE_THICKNESS, SceneLayout
+from tasks.objects import SweepParams
 
 PHASES = ("walk_in", "settle", "sweep", "manipulation", "hold")
 # The paper's phase codes (appendix E.2) each timeline phase should be detected as.
@@ -28,6 +29,16 @@ PAPER_MODE = {"walk_in": 1, "settle": 3, "sweep_pan": 2, "sweep_walk": 1, "manip
               "hold": 4}  # fmt: skip
 
 Range = tuple[float, float]
+
+# The objects stage triangulates from the camera's travel in a window before the first
+# manipulation frame (tasks/objects.py, appendix E.1); every sweep travels this multiple of the
+# stage's minimum baseline, so that no episode is rejected for lack of parallax.
+OBJECT_SWEEP = SweepParams()
+SWEEP_BASELINE_MARGIN = 1.5
+# Phase detection (appendix E.2) enters MANIP about 0.7 s after the head comes to rest (the
+# 15-frame stop hold and half the 10-frame buffer at 30 fps); the sweep and the settle after
+# it must fit in the stage's window together with this delay.
+MANIP_ENTRY_DELAY_S = 1.0
 
 
 class TimelineParams(BaseModel):
@@ -38,6 +49,9 @@ class TimelineParams(BaseModel):
     settle_s: Range = (0.5, 0.8)
     sweep_s: Range = (1.2, 2.0)  # E.1: about 1-2 s, 30-60 frames
     sweep_pan_deg: Range = (12.0, 18.0)  # half amplitude of the left-to-right pan
+    # The body's sidestep under the pan: its parallax is what the objects stage triangulates
+    # from; below 0.06 m the pan stays a rotation (E.2's ROTATE: under 0.08 m/s).
+    sweep_pan_step_m: Range = (0.045, 0.06)
     sweep_walk_m: Range = (0.18, 0.3)  # the forward walk-in variant of the sweep
     walk_sweep_probability: float = 0.3
     hold_s: Range = (1.5, 2.2)  # E.2: FINISHED after >= 30 frames of trailing stop
@@ -46,6 +60,24 @@ class TimelineParams(BaseModel):
     # Small natural head motion while standing: far below E.2's 0.03 m/s and 0.15 rad/s.
     head_sway_m: float = 0.002
     head_sway_deg: float = 0.5
+
+    @model_validator(mode="after")
+    def _sweep_gives_parallax(self) -> TimelineParams:
+        """Refuse a timeline whose sweep the objects stage could reject (see OBJECT_SWEEP)."""
+        need_m = SWEEP_BASELINE_MARGIN * OBJECT_SWEEP.min_baseline_m
+        for name in ("sweep_pan_step_m", "sweep_walk_m"):
+            if getattr(self, name)[0] < need_m:
+                raise ValueError(
+                    f"{name}: lower bound {getattr(self, name)[0]} m is under {need_m:.3f} m, "
+                    f"{SWEEP_BASELINE_MARGIN} x the objects stage's min_baseline_m"
+                )
+        window_s = self.sweep_s[1] + self.settle_s[1] + MANIP_ENTRY_DELAY_S
+        if window_s > OBJECT_SWEEP.max_duration_s:
+            raise ValueError(
+                f"sweep_s, settle_s: the longest sweep, settle and MANIP entry take {window_s:.1f}"
+                f" s, more than the objects stage's {OBJECT_SWEEP.max_duration_s} s window"
+            )
+        return self
 
 
 class HandParams(BaseModel):
@@ -278,7 +310,7 @@ def script_serve_bread(
         t = walk_s + _u(rng, tl.settle_s)
         keys.append(HeadKey(t, eye.copy(), np.array([look_yaw + amp, look_pitch, 0.0])))
         bounds.append(("settle", walk_s, t))
-        shift = np.array([rng.uniform(0.01, 0.04), 0.0, 0.0])
+        shift = np.array([_u(rng, tl.sweep_pan_step_m), 0.0, 0.0])
         keys.append(HeadKey(t + sweep_s, eye + shift, np.array([look_yaw - amp, look_pitch, 0.0])))
     else:
         back = np.array([0.0, -_u(rng, tl.sweep_walk_m), 0.0])

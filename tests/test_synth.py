@@ -13,19 +13,30 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from projectaria_tools.core import calibration, mps
+from pydantic import ValidationError
+from scipy.spatial.distance import pdist
 from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
 from schemas.constants import INDEX_TIP, PALM_CENTER, THUMB_TIP
 from schemas.geometry import invert_T, make_T, rotation_angle, transform_points
 from schemas.task_specs import SERVE_BREAD
-from sim_eval.demonstration import DemoParams, HandParams, TimelineParams, script_demonstration
-from sim_eval.fisheye import DEFAULT_CALIBRATION_JSON, fisheye_warp, rgb_calibration
+from sim_eval.demonstration import (
+    OBJECT_SWEEP,
+    SWEEP_BASELINE_MARGIN,
+    DemoParams,
+    HandParams,
+    TimelineParams,
+    script_demonstration,
+)
+from sim_eval.fisheye import DEFAULT_CALIBRATION_JSON, T_device_rgb, fisheye_warp, rgb_calibration
 from sim_eval.ground_truth import read_ground_truth, render_ground_truth
 from sim_eval.human import SKELETON_BONES, hand_landmarks_local, landmarks_world
 from sim_eval.scenes import TABLE_SIZE_XY, TABLE_THICKNESS, SceneCondition, sample_layout
-from sim_eval.synth import generate_uploads
+from sim_eval.synth import SynthParams, _episode_seed, _in_view, generate_uploads
 from tasks.ingest import is_complete, uploads_in
+from tasks.objects import select_sweep_frames
+from tasks.phases import detect_phases
 from tasks.recordings import open_recording
 from tasks.recordings.validate import validate_recording
 from tests.fixtures.synthetic import FAST_PARAMS
@@ -404,3 +415,55 @@ def test_hand_never_passes_through_the_table_top() -> None:
         height = lm[..., 2] - layout.table_height_m
         over_table = (lm[..., 1] > 0) & (np.abs(lm[..., 0]) < TABLE_SIZE_XY[0] / 2)
         assert not (over_table & (height < 0.0) & (height > -TABLE_THICKNESS)).any(), seed
+
+
+def _sweep_baseline_m(episode_seed: int) -> float:
+    """The camera travel the objects stage gets from one scripted episode, without rendering:
+    phase detection on the true head and in-view palm picks the first manipulation frame, as
+    the pipeline does on the decoded recording, then the stage's own window rule applies."""
+    rng = np.random.default_rng(episode_seed)
+    demo = script_demonstration(sample_layout("serve_bread", rng), rng)
+    fps = SynthParams().fps
+    t_s = np.arange(int(np.floor(demo.duration_s * fps)) + 1) / fps
+    t_ns = np.round(t_s * 1e9).astype(np.int64)
+    calibration_json = DEFAULT_CALIBRATION_JSON.read_text()
+    T_world_rgb = demo.T_world_rgb(t_s)
+    palm = demo.hand(t_s)[0][:, PALM_CENTER]
+    seen = _in_view(rgb_calibration(calibration_json, 704), T_world_rgb, palm[:, None])[:, 0]
+    palms = np.where(seen[:, None], palm, np.nan)[:, None]
+    T_world_device = T_world_rgb @ invert_T(T_device_rgb(calibration_json))
+    first = detect_phases(t_ns, T_world_device, palms).episodes[0][0]
+    window = OBJECT_SWEEP.model_copy(update={"min_baseline_m": 1e-9, "max_frames": len(t_s)})
+    idx = select_sweep_frames(t_ns, T_world_rgb, first, window)
+    return float(pdist(T_world_rgb[idx, :3, 3]).max())
+
+
+@pytest.mark.parametrize(
+    "seeds",
+    [
+        pytest.param(range(1), id="seed0"),
+        pytest.param(range(40), id="40seeds", marks=pytest.mark.slow),
+    ],
+)
+def test_every_sweep_gives_the_objects_stage_its_parallax(seeds: range) -> None:
+    """`humanego synth --seed S --episodes 12`: no recording is rejected by the objects stage
+    for too little parallax (seed 0 episode 5 once moved only 1.9 cm)."""
+    baselines = {
+        (seed, index): _sweep_baseline_m(_episode_seed(seed, index))
+        for seed in seeds
+        for index in range(12)
+    }
+    short = {k: round(v, 4) for k, v in baselines.items() if v < OBJECT_SWEEP.min_baseline_m}
+    assert not short
+    # The margin, less the head sway's few millimetres.
+    assert min(baselines.values()) > 0.9 * SWEEP_BASELINE_MARGIN * OBJECT_SWEEP.min_baseline_m
+
+
+def test_timeline_refuses_a_sweep_step_below_the_parallax_baseline() -> None:
+    with pytest.raises(ValidationError, match=r"sweep_pan_step_m: lower bound 0\.01 m is under"):
+        TimelineParams(sweep_pan_step_m=(0.01, 0.04))
+
+
+def test_timeline_refuses_a_sweep_longer_than_the_objects_window() -> None:
+    with pytest.raises(ValidationError, match=r"more than the objects stage's 4\.0 s window"):
+        TimelineParams(sweep_s=(1.2, 3.0))
