@@ -83,6 +83,10 @@ class Registry:
     def from_settings(cls, settings: Settings) -> Registry:
         return cls(settings.registry_url)
 
+    def __reduce__(self) -> tuple[type[Registry], tuple[str]]:
+        """Pickled as its URL: a Dask or Ray worker process opens its own engine."""
+        return (Registry, (self.url,))
+
     def upgrade(self, revision: str = "head") -> None:
         config = alembic_config()
         with self.engine.begin() as connection:
