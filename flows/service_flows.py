@@ -21,21 +21,33 @@ NIGHTLY = "retrain-and-evaluate/nightly"
 
 
 def task_runner(settings: ServiceSettings) -> TaskRunner:
-    """The per-recording fan-out runner the settings select (DESIGN.md 5, scale-out)."""
+    """The per-recording fan-out runner the settings select (DESIGN.md 5, scale-out).
+
+    Without an address, Dask and Ray start a local cluster of `fanout_workers` single-threaded
+    workers and no dashboard (no port to collide with another flow run's).
+    """
+    address, workers = settings.task_runner_address, settings.fanout_workers
     if settings.task_runner == "threads":
-        return ThreadPoolTaskRunner(max_workers=settings.fanout_workers)
+        return ThreadPoolTaskRunner(max_workers=workers)
     try:
         if settings.task_runner == "dask":
             from prefect_dask import DaskTaskRunner
 
-            return DaskTaskRunner(address=settings.task_runner_address)
+            if address:
+                return DaskTaskRunner(address=address)
+            local = {"n_workers": workers, "threads_per_worker": 1, "dashboard_address": None}
+            return DaskTaskRunner(cluster_kwargs=local)
         from prefect_ray import RayTaskRunner
 
-        return RayTaskRunner(address=settings.task_runner_address)
+        if address:
+            return RayTaskRunner(address=address)
+        return RayTaskRunner(init_kwargs={"num_cpus": workers, "include_dashboard": False})
     except ImportError:
+        name = settings.task_runner
+        install = {"dask": "prefect-dask", "ray": "'.[ray]'"}[name]
         raise HumanEgoError(
-            f"HUMANEGO_TASK_RUNNER={settings.task_runner}: needs the package "
-            f"prefect-{settings.task_runner} (pip install prefect-{settings.task_runner})"
+            f"HUMANEGO_TASK_RUNNER={name}: needs prefect-{name} "
+            f"(pip install -c requirements.lock {install})"
         ) from None
 
 

@@ -32,9 +32,13 @@ class ServiceSettings(Settings):
         "threads", description="per-recording fan-out: bounded threads, or Dask / Ray"
     )
     task_runner_address: str | None = Field(
-        None, description="an existing Dask scheduler or Ray cluster; default a local one"
+        None,
+        description="an existing Dask scheduler (tcp://host:8786) or Ray cluster "
+        "(ray://host:10001, or auto); none: a local cluster of fanout_workers",
     )
-    fanout_workers: int = Field(2, ge=1, description="bound of the per-recording thread pool")
+    fanout_workers: int = Field(
+        2, ge=1, description="per-recording threads, or workers of the local Dask / Ray cluster"
+    )
 
     @property
     def api_url(self) -> str:
