@@ -15,4 +15,5 @@ pytest_plugins = [
     "tests.fixtures.visual",
     "tests.fixtures.objects",
     "tests.fixtures.hands",
+    "tests.fixtures.object_store",
 ]
