@@ -18,15 +18,14 @@ import re
 import shutil
 import tempfile
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import fsspec
-from fsspec import AbstractFileSystem
-
 from schemas.errors import NotFoundError
 
-if TYPE_CHECKING:
+if TYPE_CHECKING:  # fsspec and Prefect load only for a URL data dir: a plain path stays lean
+    from fsspec import AbstractFileSystem
     from prefect.filesystems import RemoteFileSystem
 
 COMPLETE = ".complete"  # an object store's folder is whole once this object exists
@@ -45,6 +44,8 @@ def check_data_dir(value: str) -> str:
     match = _URL.match(value)
     if match is None:
         return value
+    import fsspec
+
     protocol, rest = match["protocol"].lower(), match["rest"]
     if protocol in ("file", "local"):
         return rest
@@ -136,6 +137,8 @@ class RemoteFolder:
 
     @classmethod
     def open(cls, url: str, cache: Path) -> RemoteFolder:
+        import fsspec
+
         # No listings cache: other machines add folders, and a stale listing would hide them.
         fs, root = fsspec.core.url_to_fs(url, use_listings_cache=False)
         return cls(base_url=url, fs=fs, root=root.rstrip("/"), cache=cache)
@@ -223,11 +226,21 @@ class RemoteFolder:
         local = self.fetch(top)
         return local / rest if rest else local
 
-    def result_storage(self) -> RemoteFileSystem:
-        """A Prefect file-system block on the same URL (Prefect reads and writes it by fsspec)."""
+    @cached_property
+    def _result_block(self) -> RemoteFileSystem:
         from prefect.filesystems import RemoteFileSystem
 
-        return RemoteFileSystem(basepath=self.base_url)
+        block = RemoteFileSystem(basepath=self.base_url)
+        digest = hashlib.sha256(self.base_url.encode()).hexdigest()[:16]
+        block.save(f"humanego-{digest}", overwrite=True, _sync=True)
+        return block
+
+    def result_storage(self) -> RemoteFileSystem:
+        """A Prefect file-system block on the same URL (Prefect reads and writes it by fsspec).
+
+        Prefect takes only a block saved on its server; every worker then loads it from there.
+        """
+        return self._result_block
 
 
 Location = LocalFolder | RemoteFolder
