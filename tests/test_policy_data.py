@@ -15,6 +15,7 @@ from tasks.policy.data import (
     Normalizer,
     crop_image,
     crop_points,
+    hand_positions,
     load_policy_data,
     make_batch,
     make_loader,
@@ -29,21 +30,22 @@ def data(small_dataset):
 
 @pytest.fixture(scope="module")
 def norm(data):
-    return Normalizer.from_stats(data.stats)
+    return Normalizer.for_data(data)
 
 
 def test_chunks_are_the_next_k_frames_and_masked_past_the_episode_end(data, norm):
     end = int(data.episode_end[0])  # first episode: rows [0, end)
     frames = np.array([0, end - 10, end - 1])
     batch = make_batch(data, norm, frames, None, AugmentConfig())
-    expected = norm.normalise_actions(data.action[0:CHUNK_SIZE])
+    expected = norm.normalise_actions(data.action[0:CHUNK_SIZE], hand_positions(data.ict[0]))
     np.testing.assert_allclose(batch["action"][0], expected, atol=1e-6)
     valid_steps = batch["action_mask"].any(-1)  # (B, K)
     assert valid_steps[0].all()
     assert valid_steps[1, :10].all() and not valid_steps[1, 10:].any()
     assert valid_steps[2, :1].all() and not valid_steps[2, 1:].any()
     # Past the end, targets never leak frames of the next episode.
-    np.testing.assert_allclose(batch["action"][1, 9], norm.normalise_actions(data.action[end - 1]))
+    last = norm.normalise_actions(data.action[end - 1], hand_positions(data.ict[end - 10]))
+    np.testing.assert_allclose(batch["action"][1, 9], last, atol=1e-6)
     assert not batch["object_motion_mask"][1, 10:].any()
     assert not batch["trace_2d_mask"][1, 10:].any()
     # Latent consistency looks K frames ahead: only the first frame's target exists.
@@ -56,8 +58,24 @@ def test_absent_left_hand_is_masked_and_only_positions_are_normalised(data, norm
     assert not batch["action_mask"][0, :, :10].any() and batch["action_mask"][0, :, 10:].all()
     raw = data.action[5:55]
     np.testing.assert_allclose(batch["action"][0, :, 13:20], raw[:, 13:20])  # 6D rot + grasp
-    pos = batch["action"][0][:, POS_DIMS[3:]] * norm.hand_pos_std[1] + norm.hand_pos_mean[1]
-    np.testing.assert_allclose(pos, raw[:, 10:13], atol=1e-5)
+    offset = batch["action"][0][:, POS_DIMS[3:]] * norm.hand_pos_std[1] + norm.hand_pos_mean[1]
+    np.testing.assert_allclose(offset + batch["hand_pos"][0, 1], raw[:, 10:13], atol=1e-5)
+    np.testing.assert_allclose(offset[0], 0.0, atol=1e-5)  # the chunk starts at the hand
+
+
+def test_relative_and_absolute_normalisers_decode_to_the_same_ref_positions(data):
+    frames = np.array([3, 40, 200])
+    for relative in (True, False):
+        norm = Normalizer.for_data(data, relative)
+        batch = make_batch(data, norm, frames, None, AugmentConfig())
+        decoded = norm.denormalise_actions(batch["action"], batch["hand_pos"])
+        np.testing.assert_allclose(decoded[:, 0], data.action[frames], atol=1e-5)
+    # Relative offsets are standardised over the training frames: about unit spread.
+    rel = make_batch(
+        data, Normalizer.for_data(data), data.frames("train")[::7], None, AugmentConfig()
+    )
+    right = rel["action"][..., POS_DIMS[3:]][rel["action_mask"][..., POS_DIMS[3:]].all(-1)]
+    assert 0.5 < right.std() < 2.0
 
 
 def test_random_crop_moves_the_2d_targets_with_the_image():

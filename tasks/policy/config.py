@@ -32,6 +32,9 @@ class ModelConfig(_Strict):
     # names a shared context encoder without its depth; 2 is our choice.
     encoder_layers: int = Field(2, ge=0)
     patch_size: int = Field(16, ge=4)  # 16x16 patches on 240x320 (appendix I)
+    # Chunk positions as offsets from the current hand position (tasks/policy/data.Normalizer);
+    # False: absolute REF positions. The paper leaves the parameterisation open; ours.
+    relative_positions: bool = True
     use_image: bool = True  # ablation switches (section 4.4)
     use_ict: bool = True
     region_attention: bool = True  # eq. region_attention, appendix F.1 "Additional tricks"

@@ -7,9 +7,11 @@ masks at episode ends. Workers (torch DataLoader, fork) decode and augment whole
 OpenCV on uint8 images. A batch's randomness comes from (run seed, epoch, batch index) only,
 so every epoch sees fresh augmentations and a resumed run sees the same batches.
 
-Normalisation: hand and anchor positions by the dataset's mean/std (stats.json); 6D rotations,
-grasp, ICT tokens (translations already divided by 0.5 m) and 2D keypoints (already in [0, 1])
-are kept as they are.
+Normalisation: action positions are offsets from the current hand position (the hand token's
+REF translation, as the policy sees it), standardised by the offsets' mean/std over the training
+frames; with `relative=False`, absolute REF positions by the dataset's mean/std (stats.json).
+The anchor position by its stats.json mean/std. 6D rotations, grasp, ICT tokens (translations
+already divided by 0.5 m) and 2D keypoints (already in [0, 1]) are kept as they are.
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ from schemas.constants import (
     POLICY_IMAGE_WIDTH,
     POSE9,
     TOKEN_DIM,
+    TOKEN_TRANSLATION_SCALE_M,
 )
 from schemas.errors import HumanEgoError
 from storage.datasets import open_dataset
@@ -48,17 +51,33 @@ GRASP_DIMS = np.array(ACTION_GRASP)  # (2,)
 _STD_FLOOR_M = 1e-3  # a constant feature must not blow up the normalisation
 
 
+def hand_positions(ict: np.ndarray) -> np.ndarray:
+    """(..., E, 29) ICT tokens -> (..., 2, 3) current left/right hand positions in REF metres."""
+    return ict[..., :2, 1:4] * TOKEN_TRANSLATION_SCALE_M
+
+
 @dataclass(frozen=True)
 class Normalizer:
-    """Position normalisation of actions (per hand) and of the anchor object's pose."""
+    """Position normalisation of actions (per hand) and of the anchor object's pose.
 
-    hand_pos_mean: np.ndarray  # (2, 3) metres, REF
+    Relative (the default, our choice; the paper states camera-frame targets without their
+    parameterisation): a chunk's positions are offsets from the current hand position, so the
+    network need not copy the hand's absolute position through attention, and an error in the
+    first steps of a chunk no longer scales with how far the hand is from the dataset mean.
+    Decoded targets are still absolute REF positions.
+    """
+
+    hand_pos_mean: np.ndarray  # (2, 3) metres: of the offsets (relative) or positions, REF
     hand_pos_std: np.ndarray  # (2, 3)
     anchor_pos_mean: np.ndarray  # (3,)
     anchor_pos_std: np.ndarray  # (3,)
+    relative: bool = True
 
     @classmethod
-    def from_stats(cls, stats: dict, file: Path | str = "stats.json") -> Normalizer:
+    def for_data(cls, data: PolicyData, relative: bool = True) -> Normalizer:
+        """Anchor statistics from stats.json; hand statistics from stats.json (absolute) or
+        from the K-step offsets of the training frames (relative)."""
+        stats, file = data.stats, f"dataset {data.dataset_id}: stats.json"
         try:
             action_mean = np.asarray(stats["action"]["mean"], np.float32).ravel()
             action_std = np.asarray(stats["action"]["std"], np.float32).ravel()
@@ -69,34 +88,70 @@ class Normalizer:
             raise HumanEgoError(f"{file}: {missing}: missing (mean and std expected)") from None
         if action_mean.shape != (ACTION_DIM,) or object_mean.shape != (MAX_OBJECTS * POSE9,):
             raise HumanEgoError(f"{file}: action/object_poses stats: wrong length")
+        hand_mean, hand_std = action_mean[POS_DIMS], action_std[POS_DIMS]
+        if relative:
+            hand_mean, hand_std = _offset_stats(data)
         return cls(
-            hand_pos_mean=action_mean[POS_DIMS].reshape(2, 3),
-            hand_pos_std=np.maximum(action_std[POS_DIMS], _STD_FLOOR_M).reshape(2, 3),
+            hand_pos_mean=hand_mean.reshape(2, 3),
+            hand_pos_std=np.maximum(hand_std, _STD_FLOOR_M).reshape(2, 3),
             anchor_pos_mean=object_mean[:3],
             anchor_pos_std=np.maximum(object_std[:3], _STD_FLOOR_M),
+            relative=relative,
         )
 
-    def to_json(self) -> dict[str, list]:
-        return {k: getattr(self, k).tolist() for k in self.__dataclass_fields__}
+    def to_json(self) -> dict:
+        out: dict = {k: getattr(self, k) for k in self.__dataclass_fields__}
+        return {k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in out.items()}
 
     @classmethod
-    def from_json(cls, data: dict[str, list]) -> Normalizer:
-        return cls(**{k: np.asarray(v, np.float32) for k, v in data.items()})
+    def from_json(cls, data: dict) -> Normalizer:
+        arrays = {k: np.asarray(v, np.float32) for k, v in data.items() if k != "relative"}
+        return cls(**arrays, relative=bool(data.get("relative", False)))
 
-    def normalise_actions(self, action: np.ndarray) -> np.ndarray:
-        """(..., 20) REF actions -> positions standardised, rotations and grasp unchanged."""
+    def _origin(self, hands: np.ndarray | None, ndim: int) -> np.ndarray:
+        """(..., 1, 6) positions subtracted before standardising: hands (..., 2, 3) or 0."""
+        if not self.relative:
+            return np.zeros(6, np.float32)
+        if hands is None:
+            raise ValueError("relative normaliser: the current hand positions are needed")
+        origin = hands.reshape(*hands.shape[:-2], 6)
+        return origin[..., None, :] if ndim > origin.ndim else origin
+
+    def normalise_actions(self, action: np.ndarray, hands: np.ndarray | None = None) -> np.ndarray:
+        """(..., K, 20) REF actions -> positions standardised (offsets from `hands` (..., 2, 3)
+        when relative), rotations and grasp unchanged."""
         out = action.copy()
-        out[..., POS_DIMS] = (action[..., POS_DIMS] - self.hand_pos_mean.ravel()) / (
+        origin = self._origin(hands, action.ndim)
+        out[..., POS_DIMS] = (action[..., POS_DIMS] - origin - self.hand_pos_mean.ravel()) / (
             self.hand_pos_std.ravel()
         )
         return out
 
-    def denormalise_actions(self, action: np.ndarray) -> np.ndarray:
+    def denormalise_actions(
+        self, action: np.ndarray, hands: np.ndarray | None = None
+    ) -> np.ndarray:
         out = action.copy()
-        out[..., POS_DIMS] = action[..., POS_DIMS] * self.hand_pos_std.ravel() + (
-            self.hand_pos_mean.ravel()
+        origin = self._origin(hands, action.ndim)
+        out[..., POS_DIMS] = (
+            action[..., POS_DIMS] * self.hand_pos_std.ravel() + self.hand_pos_mean.ravel() + origin
         )
         return out
+
+
+def _offset_stats(data: PolicyData) -> tuple[np.ndarray, np.ndarray]:
+    """(6,) mean and std of action position minus current hand position, over the K steps of
+    every training frame's chunk (inside its episode, hand present)."""
+    rows = data.frames("train")
+    ahead = rows[:, None] + np.arange(CHUNK_SIZE)
+    valid = ahead < data.episode_end[rows][:, None]
+    ahead = np.minimum(ahead, data.episode_end[rows][:, None] - 1)
+    offsets = data.action[ahead][..., POS_DIMS] - hand_positions(data.ict[rows]).reshape(-1, 1, 6)
+    present = data.action_mask[ahead][..., POS_DIMS] & valid[..., None]
+    present &= data.ict_mask[rows][:, None, np.repeat([0, 1], 3)]
+    count = np.maximum(present.sum((0, 1)), 1)
+    mean = (offsets * present).sum((0, 1)) / count
+    var = (((offsets - mean) ** 2) * present).sum((0, 1)) / count
+    return mean.astype(np.float32), np.sqrt(var).astype(np.float32)
 
 
 @dataclass
@@ -384,7 +439,8 @@ def make_batch(
         "ict_mask": ict_mask,
         "anchor_uv": kp[:, 0, ANCHOR_KEYPOINT].astype(np.float32),
         "anchor_uv_mask": kp_mask[:, 0, ANCHOR_KEYPOINT],
-        "action": norm.normalise_actions(action).astype(np.float32),
+        "hand_pos": hand_positions(ict).astype(np.float32),  # the origin of relative actions
+        "action": norm.normalise_actions(action, hand_positions(ict)).astype(np.float32),
         "action_mask": action_mask,
         "object_motion": anchor.astype(np.float32),
         "object_motion_mask": anchor_mask,

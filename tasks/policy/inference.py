@@ -28,7 +28,7 @@ from schemas.errors import HumanEgoError
 from schemas.geometry import matrix_from_rot6d
 from tasks.policy.checkpoint import checkpoint_dir, load_weights, read_state
 from tasks.policy.config import PolicyConfig
-from tasks.policy.data import Normalizer
+from tasks.policy.data import Normalizer, hand_positions
 from tasks.policy.flow_matching import sample_chunk
 from tasks.policy.model import Context, PolicyModel
 
@@ -112,16 +112,18 @@ class Policy:
         """One K = 50 step bimanual action chunk for the observation."""
         ctx = self.encode(obs)
         chunk = sample_chunk(self.model, ctx, self.noise, self.config.train.euler_steps)
-        return self.decode(chunk[0].float().cpu().numpy(), np.asarray(obs.ict_mask[:2], bool))
+        return self.decode(chunk[0].float().cpu().numpy(), obs)
 
-    def decode(self, chunk: np.ndarray, hand_mask: np.ndarray) -> ActionChunk:
-        """(K, 20) normalised chunk -> REF positions, rotations, grasp values and flags."""
-        actions = self.norm.denormalise_actions(chunk).reshape(-1, 2, 10)
+    def decode(self, chunk: np.ndarray, obs: Observation) -> ActionChunk:
+        """(K, 20) normalised chunk planned from `obs` -> REF positions (offsets added to the
+        observed hand positions when relative), rotations, grasp values and flags."""
+        hands = hand_positions(np.asarray(obs.ict, np.float32))
+        actions = self.norm.denormalise_actions(chunk, hands).reshape(-1, 2, 10)
         grasp = np.clip(actions[..., 9], 0.0, 1.0)
         return ActionChunk(
             positions=actions[..., :3].astype(np.float64),
             rotations=matrix_from_rot6d(actions[..., 3:9]),
             grasp=grasp,
             closed=grasp > self.config.train.grasp_threshold,
-            hand_mask=hand_mask,
+            hand_mask=np.asarray(obs.ict_mask[:2], bool),
         )

@@ -102,8 +102,8 @@ def evaluate_policy(
         with _autocast(device):
             ctx = model.encode_context(inputs)
             chunk = sample_chunk(model, ctx, x0, cfg.train.euler_steps)
-        preds.append(norm.denormalise_actions(chunk.float().cpu().numpy()))
-        trues.append(norm.denormalise_actions(batch["action"]))
+        preds.append(norm.denormalise_actions(chunk.float().cpu().numpy(), batch["hand_pos"]))
+        trues.append(norm.denormalise_actions(batch["action"], batch["hand_pos"]))
         masks.append(batch["action_mask"])
     return chunk_metrics(
         np.concatenate(preds),
@@ -142,7 +142,7 @@ def train_policy(
     if tc.torch_threads:
         torch.set_num_threads(tc.torch_threads)
     data = load_policy_data(dataset_dir)
-    norm = Normalizer.from_stats(data.stats, Path(dataset_dir) / "stats.json")
+    norm = Normalizer.for_data(data, cfg.model.relative_positions)
     train_frames, val_frames = data.frames("train"), validation_frames(data, tc.val_max_samples)
     per_epoch = len(train_frames) // tc.batch_size
     if per_epoch == 0:
