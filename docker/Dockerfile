@@ -26,7 +26,8 @@ COPY tasks tasks
 COPY storage storage
 COPY schemas schemas
 COPY sim_eval sim_eval
-RUN pip install --no-cache-dir -c requirements.lock .
+# The s3 extra: HUMANEGO_DATA_DIR may be an s3:// URL (docker/README.md).
+RUN pip install --no-cache-dir -c requirements.lock '.[s3]'
 
 VOLUME ["/data"]
 EXPOSE 4200

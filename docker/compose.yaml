@@ -13,7 +13,10 @@ x-humanego: &humanego
   environment: &env
     PREFECT_API_URL: http://prefect-server:4200/api
     PREFECT_SERVER_ANALYTICS_ENABLED: "false"
-    HUMANEGO_DATA_DIR: /data
+    # The volume, or an object store shared with other machines (s3://bucket/prefix, plus the
+    # AWS_* variables in an override file); the volume keeps each machine's local folders.
+    HUMANEGO_DATA_DIR: ${HUMANEGO_DATA_DIR:-/data}
+    HUMANEGO_LOCAL_DIR: /data
     HUMANEGO_DATABASE_URL: postgresql+psycopg://humanego:humanego@postgres:5432/humanego
     HUMANEGO_TASK_RUNNER: ${HUMANEGO_TASK_RUNNER:-threads}
     MUJOCO_GL: egl
