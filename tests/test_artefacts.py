@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import uuid
+
 import pytest
 from prefect import flow, task
 from pydantic import BaseModel
 
 from storage.artefacts import PREFECT_RECORD, ArtefactStore, StageSpec, artefact_key
+from storage.location import RemoteFolder
 
 
 class Params(BaseModel):
@@ -69,6 +72,24 @@ def test_concurrent_writers_of_a_key_keep_the_first_finished(tmp_path):
             (inner / "who").write_text("second")
     assert (store.path("s", "k") / "who").read_text() == "second"
     assert [p.name for p in (tmp_path / "s").iterdir()] == ["k"]
+
+
+def test_object_store_write_appears_whole_and_another_machine_reads_it(tmp_path):
+    url = f"memory://artefacts-{uuid.uuid4().hex}"
+    store = ArtefactStore(RemoteFolder.open(url, tmp_path / "cache-a"))
+    with store.write("s", "k") as tmp:
+        (tmp / "a.bin").write_bytes(b"x")
+        assert not store.exists("s", "k")
+    assert store.exists("s", "k")
+    with pytest.raises(KeyboardInterrupt), store.write("s", "failed") as tmp:
+        (tmp / "half.bin").write_bytes(b"x")
+        raise KeyboardInterrupt
+    remote = store.location
+    assert not store.exists("s", "failed") and not remote.fs.exists(f"{remote.root}/s/failed")
+    other = ArtefactStore(RemoteFolder.open(url, tmp_path / "cache-b"))
+    assert other.exists("s", "k")
+    assert other.path("s", "k").is_relative_to(tmp_path / "cache-b")
+    assert (other.path("s", "k") / "a.bin").read_bytes() == b"x"
 
 
 calls: list[str] = []

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import uuid
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -24,9 +25,11 @@ from storage.datasets import (
     dataset_id,
     open_dataset,
     open_registered_dataset,
+    open_stored_dataset,
     register_dataset,
     registered_datasets,
 )
+from storage.settings import get_settings
 
 
 def _episode_frames(n: int, rng: np.random.Generator, right_only: bool = True) -> dict:
@@ -162,6 +165,29 @@ def test_dataset_id_is_content_addressed():
     assert dataset_id("serve_bread", keys, Params()) != dataset_id(
         "serve_bread", keys, Params(val_fraction=0.3)
     )
+
+
+def test_dataset_in_an_object_store_registers_its_url_and_opens_from_a_fresh_cache(
+    tmp_path, sqlite_registry, monkeypatch
+):
+    data_dir = f"memory://datasets-{uuid.uuid4().hex}"
+    monkeypatch.setenv("HUMANEGO_DATA_DIR", data_dir)
+    monkeypatch.setenv("HUMANEGO_CACHE_DIR", str(tmp_path / "cache-a"))
+    store = get_settings().store("datasets")
+    rng = np.random.default_rng(2)
+    with DatasetWriter(store, "ds-1", rows_per_part=32) as writer:
+        for i, n in enumerate((50, 30)):
+            writer.add_episode(_meta(f"rec{i}", "train"), _episode_frames(n, rng))
+        local = writer.finish("serve_bread", ["rec0", "rec1"], {}, {}, fps=30.0)
+    assert local.is_relative_to(tmp_path / "cache-a")
+    register_dataset(sqlite_registry, open_stored_dataset(store, "ds-1"))
+    [row] = registered_datasets(sqlite_registry)
+    assert row.path == f"{data_dir}/datasets/ds-1"
+
+    monkeypatch.setenv("HUMANEGO_CACHE_DIR", str(tmp_path / "cache-b"))  # another machine
+    dataset = open_registered_dataset(sqlite_registry, "ds-1")
+    assert dataset.path.is_relative_to(tmp_path / "cache-b") and dataset.uri == row.path
+    assert dataset.frames.to_table().equals(open_dataset(local).frames.to_table())
 
 
 def test_registered_dataset_round_trips_through_the_registry(tmp_path, sqlite_registry):
