@@ -8,6 +8,7 @@ from the bucket alone.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 import subprocess
@@ -15,12 +16,11 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-import pyarrow.compute as pc
 import pytest
 
 from flows.ingest import ingest
 from flows.preprocess import preprocess
-from storage.datasets import open_registered_dataset
+from storage.datasets import Dataset, open_registered_dataset
 from storage.registry import Registry
 from storage.settings import get_settings
 from tasks.pipeline import STAGES
@@ -30,20 +30,25 @@ import hashlib, json
 from storage.datasets import open_registered_dataset
 from storage.registry import Registry
 from storage.settings import get_settings
-registry = Registry.from_settings(get_settings())
+from tasks.recordings import open_recording
+settings = get_settings()
+registry = Registry.from_settings(settings)
 dataset = open_registered_dataset(registry, {dataset_id!r})
 images = dataset.frames.to_table(columns=["observation.image"]).column(0).to_pylist()
+recordings = {{
+    r.id: open_recording(settings.store("raw").local_path(r.raw_path)).metadata.num_frames
+    for r in registry.recordings()
+}}
 print(json.dumps({{
     "path": str(dataset.path),
     "frames": dataset.frames.count_rows(),
     "images_sha256": hashlib.sha256(b"".join(images)).hexdigest(),
+    "recording_frames": recordings,
 }}))
 """
 
 
-def _images_sha256(dataset) -> str:
-    import hashlib
-
+def _images_sha256(dataset: Dataset) -> str:
     images = dataset.frames.to_table(columns=["observation.image"]).column(0).to_pylist()
     return hashlib.sha256(b"".join(images)).hexdigest()
 
@@ -115,4 +120,8 @@ def test_ingest_and_preprocess_on_s3_and_a_second_machine_reads_the_dataset_back
     assert Path(read["path"]).is_relative_to(tmp_path / "cache-c")
     assert read["frames"] == summary.frames
     assert read["images_sha256"] == expected
-    assert pc.sum(dataset.frames.to_table(columns=["frame_index"]).column(0)).as_py() >= 0
+    # The raw recordings too: downloaded into the fresh cache and opened by the reader.
+    registry = Registry.from_settings(get_settings())
+    assert read["recording_frames"] == {r.id: r.frames for r in registry.recordings()}
+    registry.close()
+    assert all(any((tmp_path / "cache-c").glob(f"*/raw/{rid}/*")) for rid in ids)
