@@ -1,4 +1,5 @@
-"""Workers on several machines: ingest and preprocess with the data dir on S3 (moto, 127.0.0.1).
+"""Workers on several machines: ingest and preprocess with the data dir on S3 (moto, 127.0.0.1)
+and the registry on the local PostgreSQL.
 
 Machine A ingests synthetic uploads and preprocesses them; the raw store, every stage artefact
 and the dataset end up in the bucket, and nothing of them in A's local folder. Machine B (a fresh
@@ -54,9 +55,11 @@ def _images_sha256(dataset: Dataset) -> str:
 
 
 @pytest.mark.slow
+@pytest.mark.postgres
 def test_ingest_and_preprocess_on_s3_and_a_second_machine_reads_the_dataset_back(
     prefect_harness,
     s3_data_dir: str,
+    postgres_url: str,
     synthetic_uploads: Callable[..., list[Path]],
     tmp_path: Path,
     monkeypatch: pytest.MonkeyPatch,
@@ -67,7 +70,7 @@ def test_ingest_and_preprocess_on_s3_and_a_second_machine_reads_the_dataset_back
     monkeypatch.setenv("HUMANEGO_DATA_DIR", s3_data_dir)
     monkeypatch.setenv("HUMANEGO_LOCAL_DIR", str(local))
     monkeypatch.setenv("HUMANEGO_CACHE_DIR", str(tmp_path / "cache-a"))
-    monkeypatch.setenv("HUMANEGO_DATABASE_URL", f"sqlite:///{tmp_path / 'registry.db'}")
+    monkeypatch.setenv("HUMANEGO_DATABASE_URL", postgres_url)  # what several machines share
     monkeypatch.setenv("HUMANEGO_UPLOAD_QUIET_S", "0")
     uploads = synthetic_uploads(2, seed=11)  # the same uploads as test_task_runners
     for upload in uploads:
