@@ -175,7 +175,7 @@ def test_valid_aria_upload_is_stored_under_its_sha256_and_registered(
     assert row is not None
     assert (row.task, row.status, row.kind, row.frames) == (TASK, "accepted", "aria", 8)
     assert row.duration_s == pytest.approx(0.35, abs=0.01)
-    stored = Path(data_settings.local_root) / "raw" / expected_id
+    stored = Path(data_settings.data_dir) / "raw" / expected_id
     assert Path(row.raw_path) == stored / "recording.vrs"
     assert hash_upload(_aria_entries(stored)) == expected_id
     assert _snapshot(stored / "mps_recording_vrs") == _snapshot(aria_upload / "mps_recording_vrs")
@@ -390,7 +390,7 @@ def test_upload_half_moved_by_a_killed_run_is_finished_by_the_next(
     assert result.outcome == "accepted"
     assert result.recording_id == hash_upload(_aria_entries(aria_upload))
     assert list((data_settings.local_root / STAGING / TASK).iterdir()) == []
-    stored = Path(data_settings.local_root) / "raw" / (result.recording_id or "")
+    stored = Path(data_settings.data_dir) / "raw" / (result.recording_id or "")
     assert sorted(p.name for p in stored.iterdir()) == [
         "ingest.json",
         "mps_recording_vrs",
@@ -499,7 +499,7 @@ def test_two_ingest_processes_register_each_upload_exactly_once(
     assert sorted(accepted) == sorted({*accepted}) and len(accepted) == count
     rows = registry.recordings()
     assert len(rows) == count and all(r.status == "accepted" for r in rows)
-    assert len(list((Path(data_settings.local_root) / "raw").iterdir())) == count
+    assert len(list((Path(data_settings.data_dir) / "raw").iterdir())) == count
     # One copy of the duplicated content stays in the inbox: the one processed second.
     left = sorted(p.name for p in task_inbox.iterdir())
     assert left in (["mps_take0_vrs", "take0.vrs"], ["mps_take0b_vrs", "take0b.vrs"])
