@@ -12,7 +12,7 @@ from functools import cached_property
 from pathlib import Path
 from typing import TypeVar
 
-from pydantic import Field, ValidationError, field_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 from pydantic_settings import (
     BaseSettings,
     PydanticBaseSettingsSource,
@@ -80,6 +80,17 @@ class Settings(BaseSettings):
     def _path_or_fsspec_url(cls, value: str) -> str:
         return check_data_dir(value)
 
+    @model_validator(mode="after")
+    def _registry_every_machine_reaches(self) -> Settings:
+        """Fail before any work: the default SQLite registry is a file on one machine's disk."""
+        if is_url(self.data_dir) and not self.database_url:
+            raise HumanEgoError(
+                f"HUMANEGO_DATA_DIR={self.data_dir}: an object-store data dir needs "
+                "HUMANEGO_DATABASE_URL (a PostgreSQL registry every machine reaches); "
+                "the default SQLite registry is a local file"
+            )
+        return self
+
     @cached_property
     def local_root(self) -> Path:
         if self.local_dir is not None:
@@ -94,12 +105,6 @@ class Settings(BaseSettings):
     def registry_url(self) -> str:
         if self.database_url:
             return self.database_url
-        if is_url(self.data_dir):
-            raise HumanEgoError(
-                f"HUMANEGO_DATA_DIR={self.data_dir}: an object-store data dir needs "
-                "HUMANEGO_DATABASE_URL (a PostgreSQL registry every machine reaches); "
-                "the default SQLite registry is a local file"
-            )
         return f"sqlite:///{(self.local_root / 'registry.db').resolve()}"
 
     def path(self, name: str) -> Path:

@@ -172,6 +172,7 @@ def test_dataset_in_an_object_store_registers_its_url_and_opens_from_a_fresh_cac
 ):
     data_dir = f"memory://datasets-{uuid.uuid4().hex}"
     monkeypatch.setenv("HUMANEGO_DATA_DIR", data_dir)
+    monkeypatch.setenv("HUMANEGO_DATABASE_URL", sqlite_registry.engine.url.render_as_string())
     monkeypatch.setenv("HUMANEGO_CACHE_DIR", str(tmp_path / "cache-a"))
     store = get_settings().store("datasets")
     rng = np.random.default_rng(2)

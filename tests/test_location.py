@@ -28,8 +28,14 @@ def _folder(tmp_path: Path, name: str = "work") -> Path:
     return folder
 
 
+def _remote_settings(data_dir: str, tmp_path: Path, **fields: object) -> Settings:
+    """Settings of an object-store data dir (which needs an explicit registry URL)."""
+    return Settings(data_dir=data_dir, database_url=f"sqlite:///{tmp_path}/r.db", **fields)
+
+
 def _memory_settings(tmp_path: Path, cache: str = "cache") -> Settings:
-    return Settings(data_dir=f"memory://humanego-{uuid.uuid4().hex}", cache_dir=tmp_path / cache)
+    data_dir = f"memory://humanego-{uuid.uuid4().hex}"
+    return _remote_settings(data_dir, tmp_path, cache_dir=tmp_path / cache)
 
 
 def test_plain_path_data_dir_keeps_every_folder_in_it(tmp_path: Path) -> None:
@@ -62,8 +68,8 @@ def test_local_publish_renames_and_the_first_writer_wins(tmp_path: Path) -> None
 
 
 def test_url_data_dir_keeps_local_folders_on_this_machine(tmp_path: Path) -> None:
-    settings = Settings(
-        data_dir="memory://lab/humanego", local_dir=tmp_path / "here", cache_dir=tmp_path / "c"
+    settings = _remote_settings(
+        "memory://lab/humanego", tmp_path, local_dir=tmp_path / "here", cache_dir=tmp_path / "c"
     )
     assert settings.path("quarantine") == tmp_path / "here" / "quarantine"
     assert settings.inbox_dir == tmp_path / "here" / "inbox"
@@ -145,10 +151,12 @@ def test_url_of_a_protocol_without_its_package_names_the_package(
         load_settings(Settings)
 
 
-def test_url_data_dir_with_the_default_sqlite_registry_is_one_line(tmp_path: Path) -> None:
-    settings = Settings(data_dir="s3://bucket/lab")
+def test_url_data_dir_with_the_default_sqlite_registry_is_one_line(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setenv("HUMANEGO_DATA_DIR", "s3://bucket/lab")
     with pytest.raises(HumanEgoError) as error:
-        _ = settings.registry_url
+        load_settings(Settings)  # at once, before any work starts
     assert str(error.value) == (
         "HUMANEGO_DATA_DIR=s3://bucket/lab: an object-store data dir needs HUMANEGO_DATABASE_URL "
         "(a PostgreSQL registry every machine reaches); the default SQLite registry is a local file"
@@ -160,7 +168,7 @@ def test_url_data_dir_with_the_default_sqlite_registry_is_one_line(tmp_path: Pat
 def test_s3_publish_and_fetch_through_a_local_server(s3_data_dir: str, tmp_path: Path) -> None:
     import s3fs
 
-    settings = Settings(data_dir=s3_data_dir, cache_dir=tmp_path / "cache-a")
+    settings = _remote_settings(s3_data_dir, tmp_path, cache_dir=tmp_path / "cache-a")
     store = settings.store("raw")
     assert store.publish(_folder(tmp_path), "abc")
     bucket = s3_data_dir.removeprefix("s3://")
