@@ -119,6 +119,7 @@ class LocalFolder:
         return self.root.joinpath(*parts)
 
     def local_path(self, url: str) -> Path:
+        """A recorded path, read in place."""
         return Path(url)
 
     def result_storage(self) -> Path:
