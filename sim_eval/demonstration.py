@@ -19,9 +19,15 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from schemas.errors import UnknownTaskError
 from schemas.geometry import gram_schmidt, invert_T, make_T, transform_points
-from sim_eval.human import landmarks_world, opening_for_tip_distance, pinch_frame_local
+from sim_eval.human import (
+    hand_landmarks_local,
+    landmarks_world,
+    opening_for_tip_distance,
+    pinch_frame_local,
+)
 from sim_eval.scenes import PLATE_THICKNESS, SceneLayout
 from tasks.objects import SweepParams
+from tasks.retarget import RetargetParams, grasp_from_landmarks
 
 PHASES = ("walk_in", "settle", "sweep", "manipulation", "hold")
 # The paper's phase codes (appendix E.2) each timeline phase should be detected as.
@@ -80,6 +86,10 @@ class TimelineParams(BaseModel):
         return self
 
 
+# How far above retargeting's closed threshold the resting hand's opening must stay.
+REST_OPEN_MARGIN = 0.1
+
+
 class HandParams(BaseModel):
     """Human variability of the Serve Bread hand motion."""
 
@@ -95,6 +105,25 @@ class HandParams(BaseModel):
     squeeze: Range = (0.9, 1.0)  # tip distance at grasp as a fraction of the croissant width
     tremor_m: float = 0.0006  # 7-11 Hz physiological tremor
     wander_m: float = 0.0015  # slow drift of the hand while holding a pose
+    # The relaxed hand before reaching and after retracting. It must retarget to an OPEN
+    # gripper: at 0.7 the tips were 6.65 cm apart, under retargeting's 7 cm closed line, so
+    # idle frames were labelled closed and a policy learned to close the gripper when idle.
+    rest_opening: float = 0.85
+
+    @model_validator(mode="after")
+    def _rest_hand_reads_open(self) -> HandParams:
+        retarget = RetargetParams()
+        g = float(
+            grasp_from_landmarks(
+                hand_landmarks_local(self.rest_opening), retarget.d_min_m, retarget.d_max_m
+            )
+        )
+        if g < retarget.closed_below + REST_OPEN_MARGIN:
+            raise ValueError(
+                f"rest_opening: {self.rest_opening} retargets to a gripper opening of {g:.2f}; "
+                f"at least {retarget.closed_below + REST_OPEN_MARGIN:.2f} (open) expected"
+            )
+        return self
 
 
 class DemoParams(BaseModel):
@@ -381,8 +410,8 @@ def script_serve_bread(
         hand_keys.append(HandKey(tk, make_T(R, pos), opening))
         return tk
 
-    key(t_manip, rest_pos, R_rest, 0.7)
-    key(rng.uniform(0.0, 0.3), rest_pos, R_rest, 0.7)
+    key(t_manip, rest_pos, R_rest, hp.rest_opening)
+    key(rng.uniform(0.0, 0.3), rest_pos, R_rest, hp.rest_opening)
     key(
         dur(rest_pos, via, 0.35, 0.7),
         via,
@@ -403,11 +432,11 @@ def script_serve_bread(
     back = in_front_of_table(up, 0.12)
     R_back = Slerp([0, 1], Rotation.from_matrix([R_place, R_rest]))(0.5).as_matrix()
     key(dur(up, back, 0.3, 0.6), back, R_back, 0.85)
-    t_done = key(dur(back, rest_pos, 0.35, 0.7), rest_pos, R_rest, 0.7)
+    t_done = key(dur(back, rest_pos, 0.35, 0.7), rest_pos, R_rest, hp.rest_opening)
     bounds.append(("manipulation", t_manip, t_done))
     hold = _u(rng, tl.hold_s)
     duration = t_done + hold
-    key(hold, rest_pos, R_rest, 0.7)
+    key(hold, rest_pos, R_rest, hp.rest_opening)
     bounds.append(("hold", t_done, duration + 1e-9))
     keys.append(HeadKey(duration, keys[-1].pos.copy(), manip_ypr.copy()))
 

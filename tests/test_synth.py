@@ -39,6 +39,7 @@ from tasks.objects import select_sweep_frames
 from tasks.phases import detect_phases
 from tasks.recordings import open_recording
 from tasks.recordings.validate import validate_recording
+from tasks.retarget import RetargetParams, grasp_from_landmarks
 from tests.fixtures.synthetic import FAST_PARAMS
 
 DILATE = np.ones((5, 5), np.uint8)  # 2 px of tolerance around a mask
@@ -467,3 +468,21 @@ def test_timeline_refuses_a_sweep_step_below_the_parallax_baseline() -> None:
 def test_timeline_refuses_a_sweep_longer_than_the_objects_window() -> None:
     with pytest.raises(ValidationError, match=r"more than the objects stage's 4\.0 s window"):
         TimelineParams(sweep_s=(1.2, 3.0))
+
+
+def test_the_resting_hand_retargets_to_an_open_gripper() -> None:
+    """Idle frames (the hand at rest before reaching and after retracting) must not read as a
+    closed gripper: at the old rest opening they did, and the policy closed when idle."""
+    retarget = RetargetParams()
+    for seed in range(5):
+        rng = np.random.default_rng(seed)
+        demo = script_demonstration(sample_layout("serve_bread", rng), rng)
+        keys = demo.hand_keys
+        rest = np.r_[np.linspace(keys[0].t, keys[1].t, 10), np.linspace(keys[-2].t, keys[-1].t, 10)]
+        g = grasp_from_landmarks(demo.hand(rest)[0], retarget.d_min_m, retarget.d_max_m)
+        assert g.min() > retarget.closed_below, (seed, g.min())
+
+
+def test_hand_params_refuse_a_rest_opening_that_reads_closed() -> None:
+    with pytest.raises(ValidationError, match=r"rest_opening: 0\.7 retargets to a gripper"):
+        HandParams(rest_opening=0.7)
