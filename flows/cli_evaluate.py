@@ -23,6 +23,9 @@ def evaluate_command(
     plan_every: int = typer.Option(
         1, "--plan-every", min=1, help="control cycles per plan (1 = every cycle, paper G.3)"
     ),
+    grasp_horizon: int | None = typer.Option(
+        None, "--grasp-horizon", min=1, help="chunk steps the any-over-horizon grasp rule reads"
+    ),
 ) -> None:
     """Evaluate a trained policy (or the scripted oracle) on the simulated WidowX AI rig."""
     import os
@@ -54,6 +57,7 @@ def evaluate_command(
             first_seed=first_seed,
             workers=workers,
             plan_every=plan_every,
+            grasp_horizon=grasp_horizon,
         )
     typer.echo(
         f"evaluation {row['id']}: {row['successes']}/{row['trials']} succeeded "

@@ -17,7 +17,10 @@ constants apply here, precisely:
 - **Safety cage**: each cycle's target moves at most 0.08 m and 0.02 rad from the previous one.
 - **Grasp**: an arm closes when *any* step of the current chunk has a grasp value above 0.6
   (any-over-horizon rule); with `grasp_latch` it then stays closed for the episode (off by
-  default: Serve Bread must release the bread).
+  default: Serve Bread must release the bread). `grasp_horizon` (ours; default the whole
+  chunk, as the paper) limits the rule to the first steps: the chunk first shows a human grasp
+  about 1.7 s before it, with the hand still 9-34 cm (median 14) from the bread (measured on
+  the synthetic data); `grasp_horizon=26` closes with the waypoint being executed instead.
 Targets are in REF (the static camera frame); an absent hand's arm is left to hold its home pose.
 """
 
@@ -43,6 +46,7 @@ class ControllerParams(BaseModel):
     chunk_size: int = Field(CHUNK_SIZE, ge=1)
     grasp_threshold: float = 0.6
     grasp_latch: bool = False
+    grasp_horizon: int | None = Field(None, ge=1)  # chunk steps the any-rule reads; None: all
     ema_alpha: float = Field(0.5, gt=0, le=1)
     overlap_smoothing: float = Field(12.0, gt=0)
     max_step_m: float = Field(0.08, gt=0)
@@ -115,7 +119,8 @@ class ChunkController:
         new_R = np.asarray(chunk.rotations, dtype=np.float64)[self._index]
         self._traj_p, self._traj_R = self._blend(new_p, new_R)
         self._active = np.asarray(chunk.hand_mask, dtype=bool)
-        closed = np.any(np.asarray(chunk.grasp) > p.grasp_threshold, axis=0) & self._active
+        grasp = np.asarray(chunk.grasp)[: p.grasp_horizon]
+        closed = np.any(grasp > p.grasp_threshold, axis=0) & self._active
         if p.grasp_latch:
             self._latched |= closed
             closed = closed | self._latched

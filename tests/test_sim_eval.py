@@ -169,6 +169,12 @@ def test_gripper_closes_when_any_step_exceeds_the_threshold_and_the_latch_holds_
     assert ctl.update(_chunk(np.zeros((50, 3)), grasp)).closed.tolist() == [False, True]
     grasp[49, 1] = 0.59
     assert not ctl.update(_chunk(np.zeros((50, 3)), grasp)).closed.any()
+    near = ChunkController(ControllerParams(grasp_horizon=26))  # up to the executed waypoint
+    near.reset(np.broadcast_to(np.eye(4), (2, 4, 4)).copy())
+    grasp[49, 1] = 0.61
+    assert not near.update(_chunk(np.zeros((50, 3)), grasp)).closed.any()
+    grasp[25, 1] = 0.61
+    assert near.update(_chunk(np.zeros((50, 3)), grasp)).closed[1]
     latched = ChunkController(ControllerParams(grasp_latch=True))
     latched.reset(np.broadcast_to(np.eye(4), (2, 4, 4)).copy())
     latched.update(_chunk(np.zeros((50, 3)), np.ones((50, 2))))
