@@ -142,11 +142,10 @@ def _offset_stats(data: PolicyData) -> tuple[np.ndarray, np.ndarray]:
     """(6,) mean and std of action position minus current hand position, over the K steps of
     every training frame's chunk (inside its episode, hand present)."""
     rows = data.frames("train")
-    ahead = rows[:, None] + np.arange(CHUNK_SIZE)
-    valid = ahead < data.episode_end[rows][:, None]
-    ahead = np.minimum(ahead, data.episode_end[rows][:, None] - 1)
-    offsets = data.action[ahead][..., POS_DIMS] - hand_positions(data.ict[rows]).reshape(-1, 1, 6)
-    present = data.action_mask[ahead][..., POS_DIMS] & valid[..., None]
+    ahead, valid = data.chunk_rows(rows, CHUNK_SIZE)
+    positions = data.action[:, POS_DIMS]
+    offsets = positions[ahead] - hand_positions(data.ict[rows]).reshape(-1, 1, 6)
+    present = data.action_mask[:, POS_DIMS][ahead] & valid[..., None]
     present &= data.ict_mask[rows][:, None, np.repeat([0, 1], 3)]
     count = np.maximum(present.sum((0, 1)), 1)
     mean = (offsets * present).sum((0, 1)) / count
@@ -175,6 +174,13 @@ class PolicyData:
 
     def __len__(self) -> int:
         return len(self.action)
+
+    def chunk_rows(self, frames: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
+        """(B, steps) rows t .. t + steps - 1 of each frame's chunk, clamped to its episode's
+        last row, and whether each step is still inside the episode."""
+        end = self.episode_end[frames][:, None]
+        ahead = frames[:, None] + np.arange(steps)
+        return np.minimum(ahead, end - 1), ahead < end
 
     def frames(self, split: str) -> np.ndarray:
         """Row indices of the frames of the `train` or `val` episodes."""
@@ -379,9 +385,7 @@ def make_batch(
     augment = rng is not None and cfg.enabled
     B = len(frames)
     end = data.episode_end[frames][:, None]  # (B, 1)
-    ahead = frames[:, None] + np.arange(horizon + 1)  # (B, K+1): t .. t+K
-    valid = ahead < end
-    rows = np.minimum(ahead, end - 1)
+    rows, valid = data.chunk_rows(frames, horizon + 1)  # (B, K+1): t .. t+K
     # Sub-step interpolation (appendix F.1 iii): blend each frame with its successor.
     alpha = np.zeros(B, np.float32)
     if augment:
@@ -433,14 +437,15 @@ def make_batch(
         images[i] = image
 
     anchor[..., :3] = (anchor[..., :3] - norm.anchor_pos_mean) / norm.anchor_pos_std
+    hands_now = hand_positions(ict).astype(np.float32)  # after state noise: what the model sees
     return {
         "image": images,
         "ict": ict.astype(np.float32),
         "ict_mask": ict_mask,
         "anchor_uv": kp[:, 0, ANCHOR_KEYPOINT].astype(np.float32),
         "anchor_uv_mask": kp_mask[:, 0, ANCHOR_KEYPOINT],
-        "hand_pos": hand_positions(ict).astype(np.float32),  # the origin of relative actions
-        "action": norm.normalise_actions(action, hand_positions(ict)).astype(np.float32),
+        "hand_pos": hands_now,  # the origin of relative actions
+        "action": norm.normalise_actions(action, hands_now).astype(np.float32),
         "action_mask": action_mask,
         "object_motion": anchor.astype(np.float32),
         "object_motion_mask": anchor_mask,
