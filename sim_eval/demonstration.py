@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from pydantic import BaseModel, model_validator
+from pydantic import BaseModel, Field, model_validator
 from scipy.interpolate import PchipInterpolator
 from scipy.spatial.transform import Rotation, Slerp
 
@@ -95,7 +95,14 @@ class HandParams(BaseModel):
 
     speed_scale: Range = (0.8, 1.25)
     transport_speed_mps: Range = (0.06, 0.09)  # slow enough to stay MANIP (E.2: 0.15 m/s)
-    approach_height_m: Range = (0.08, 0.14)
+    # The pre-grasp hover before the final descent. The robot starts anywhere above the bread
+    # (appendix D.2; sim_eval/env.py EnvParams: 12-18 cm up, within 5 cm sideways, the jaw
+    # up to 50 degrees off), so the demonstrations hover over the same region, from every side,
+    # with a yaw error the hand corrects on the way down: a policy trained only on approaches
+    # from the person's side overshot a robot that starts behind the bread and stopped there.
+    approach_height_m: Range = (0.08, 0.18)
+    pre_grasp_offset_m: float = Field(0.05, ge=0)  # square half-size around the grasp point
+    pre_grasp_yaw_deg: float = Field(40.0, ge=0)  # uniform yaw error at the hover
     lift_height_m: Range = (0.08, 0.13)
     approach_via_jitter_m: float = 0.05
     grasp_yaw_jitter_deg: float = 12.0
@@ -378,7 +385,10 @@ def script_serve_bread(
     grasp_point = croissant.T[:3, 3].copy()
     width = croissant.size_m[1]
     open_grasp = opening_for_tip_distance(width * _u(rng, hp.squeeze))
-    pre = grasp_point + np.array([0.0, -0.02, _u(rng, hp.approach_height_m)])
+    hover = rng.uniform(-hp.pre_grasp_offset_m, hp.pre_grasp_offset_m, 2)
+    pre = grasp_point + np.array([*hover, _u(rng, hp.approach_height_m)])
+    yaw_error = np.deg2rad(rng.uniform(-hp.pre_grasp_yaw_deg, hp.pre_grasp_yaw_deg))
+    R_pre = _rotz(yaw_error) @ R_grasp
 
     def in_front_of_table(toward: np.ndarray, height: float) -> np.ndarray:
         """A via point just in front of the table's edge: the hand rises before it reaches."""
@@ -415,10 +425,10 @@ def script_serve_bread(
     key(
         dur(rest_pos, via, 0.35, 0.7),
         via,
-        Slerp([0, 1], Rotation.from_matrix([R_rest, R_grasp]))(0.6).as_matrix(),
+        Slerp([0, 1], Rotation.from_matrix([R_rest, R_pre]))(0.6).as_matrix(),
         0.9,
     )
-    key(dur(via, pre, 0.3, 0.6), pre, R_grasp, 1.0)
+    key(dur(via, pre, 0.3, 0.6), pre, R_pre, 1.0)
     key(dur(pre, grasp_point, 0.08, 0.8), grasp_point, R_grasp, open_grasp + 0.25)
     t_attach = key(rng.uniform(0.35, 0.6) / speed, grasp_point, R_grasp, open_grasp)
     key(dur(grasp_point, lift, 0.08, 0.7), lift, R_grasp, open_grasp)

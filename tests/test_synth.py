@@ -29,6 +29,7 @@ from sim_eval.demonstration import (
     TimelineParams,
     script_demonstration,
 )
+from sim_eval.env import EnvParams
 from sim_eval.fisheye import DEFAULT_CALIBRATION_JSON, T_device_rgb, fisheye_warp, rgb_calibration
 from sim_eval.ground_truth import read_ground_truth, render_ground_truth
 from sim_eval.human import SKELETON_BONES, hand_landmarks_local, landmarks_world
@@ -486,3 +487,24 @@ def test_the_resting_hand_retargets_to_an_open_gripper() -> None:
 def test_hand_params_refuse_a_rest_opening_that_reads_closed() -> None:
     with pytest.raises(ValidationError, match=r"rest_opening: 0\.7 retargets to a gripper"):
         HandParams(rest_opening=0.7)
+
+
+def test_the_hand_hovers_over_the_robots_start_region_before_the_descent() -> None:
+    """The pre-grasp hover covers where the robot starts (sim_eval/env.py EnvParams: above the
+    bread, within 5 cm sideways, the jaw yawed): from every side, not only the person's."""
+    hand, env = HandParams(), EnvParams()
+    offsets, heights, yaws = [], [], []
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        keys = script_demonstration(sample_layout("serve_bread", rng), rng).hand_keys
+        pre, grasp = keys[3].T_world_pinch, keys[4].T_world_pinch
+        offsets.append(pre[:2, 3] - grasp[:2, 3])
+        heights.append(pre[2, 3] - grasp[2, 3])
+        yaws.append(Rotation.from_matrix(grasp[:3, :3].T @ pre[:3, :3]).magnitude())
+    offsets = np.array(offsets)
+    assert np.abs(offsets).max() <= hand.pre_grasp_offset_m + 1e-9
+    assert (offsets.min(axis=0) < -0.03).all() and (offsets.max(axis=0) > 0.03).all()
+    assert env.start_offset_m <= hand.pre_grasp_offset_m
+    assert min(heights) < env.start_height_m[0] < env.start_height_m[1] <= max(heights) + 0.01
+    assert max(yaws) <= np.deg2rad(hand.pre_grasp_yaw_deg) + 1e-6
+    assert max(yaws) > np.deg2rad(30.0)
