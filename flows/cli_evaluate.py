@@ -77,3 +77,46 @@ def evals_command(
     rows = [row.as_row() for row in evaluations(registry)]
     registry.close()
     print_rows(rows, as_json, EVAL_COLUMNS)
+
+
+@command("probe")
+def probe_command(
+    run: str = typer.Option(..., "--run", help="training run id (see `humanego runs`)"),
+    seed: int = typer.Option(0, "--seed", help="trial seed"),
+    plan_every: int = typer.Option(3, "--plan-every", min=1, help="control cycles per plan"),
+) -> None:
+    """Probe a trained policy open-loop along the scripted oracle's rollout: its predicted
+    grasp and motion where the truth is known, and where each grasp rule would close."""
+    import os
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from pathlib import Path
+
+    from sim_eval.evaluate import EvalParams
+    from sim_eval.probe import grasp_rule_fires, probe_policy, write_probe
+    from storage.training_runs import training_run
+    from tasks.policy.inference import Policy
+
+    registry = Registry.from_settings(get_settings())
+    try:
+        run_dir = Path(training_run(registry, run).run_dir)
+    finally:
+        registry.close()
+    params = EvalParams(plan_every=plan_every)
+    rows, outcome = probe_policy(Policy.load(run_dir), seed, params)
+    csv_path, png_path = write_probe(rows, run_dir / "probe", seed)
+    closes = next((r for r in rows if r.oracle_closed), None)
+    if closes is not None:
+        distance = 100 * closes.bread_distance_m
+        typer.echo(f"oracle closes at {closes.time_s:.1f} s, {distance:.1f} cm from the bread")
+    threshold = params.controller.grasp_threshold
+    for horizon in (11, 26, None):
+        row = grasp_rule_fires(rows, horizon, threshold)
+        steps = "whole chunk" if horizon is None else f"steps 0-{horizon - 1}"
+        where = (
+            "not before the oracle"
+            if row is None
+            else f"at {row.time_s:.1f} s, {100 * row.bread_distance_m:.1f} cm from the bread"
+        )
+        typer.echo(f"grasp rule over {steps}: closes {where}")
+    typer.echo(f"oracle outcome: {outcome.failure_mode or 'success'}\n{csv_path}\n{png_path}")

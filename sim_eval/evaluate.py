@@ -38,6 +38,7 @@ from sim_eval.scenes import SceneCondition
 from sim_eval.success import FAILURE_MODES
 
 log = logging.getLogger(__name__)
+ARM_LABELS = tuple(SEG_ARM.values())  # the segmentation labels the frontend masks out
 
 # Section 4.3: one factor at a time against the nominal scene.
 CONDITIONS: dict[str, SceneCondition] = {
@@ -220,6 +221,18 @@ def _executed_action(chunk: Chunk, controller: ChunkController) -> np.ndarray:
     )
 
 
+def start_frontend(env: RobotEnv, obs: RobotObservation) -> RobotFrontend:
+    """The robot frontend of an episode just reset, its objects found by the ORACLE
+    segmentation detector (simulation only)."""
+    robot = env.robot
+    frontend = RobotFrontend(env.task_spec, robot.K, robot.T_world_cam)
+    prompts = {o.prompt: SEG_FIRST_OBJECT + i for i, o in enumerate(env.task_spec.objects)}
+    oracle = OracleSegmentationDetector(obs.segmentation, prompts)
+    arm_mask = frontend.arm_mask(obs.segmentation, ARM_LABELS)
+    frontend.start(obs.rgb, obs.depth_m, arm_mask, oracle, oracle)
+    return frontend
+
+
 def run_trial(
     env: RobotEnv, agent: Agent, seed: int, out_dir: Path, params: EvalParams
 ) -> TrialResult:
@@ -228,20 +241,13 @@ def run_trial(
     env.times.physics_s = env.times.render_s = 0.0
     env.segmentation = agent.needs_frontend
     obs = env.reset(seed)
-    robot = env.robot
     agent.reset(env)
     controller = ChunkController(params.controller)
     controller.reset(obs.T_cam_ee)
     frontend = None
     if agent.needs_frontend:
         start = time.perf_counter()
-        frontend = RobotFrontend(env.task_spec, robot.K, robot.T_world_cam)
-        prompts = {o.prompt: SEG_FIRST_OBJECT + i for i, o in enumerate(env.task_spec.objects)}
-        oracle = OracleSegmentationDetector(obs.segmentation, prompts)
-        arm_labels = tuple(SEG_ARM.values())
-        frontend.start(
-            obs.rgb, obs.depth_m, frontend.arm_mask(obs.segmentation, arm_labels), oracle, oracle
-        )
+        frontend = start_frontend(env, obs)
         times["frontend_s"] += time.perf_counter() - start
     out_dir.mkdir(parents=True, exist_ok=True)
     mp4, mcap = out_dir / f"trial-{seed:04d}.mp4", out_dir / f"trial-{seed:04d}.mcap"
@@ -253,7 +259,7 @@ def run_trial(
             start = time.perf_counter()
             inputs = None
             if frontend is not None:
-                mask = frontend.arm_mask(obs.segmentation, tuple(SEG_ARM.values()))
+                mask = frontend.arm_mask(obs.segmentation, ARM_LABELS)
                 inputs = frontend.step(
                     obs.rgb, mask, obs.T_cam_ee, obs.gripper_opening, obs.gripper_closed
                 )

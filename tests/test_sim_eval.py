@@ -18,6 +18,7 @@ from sim_eval.frontend import OracleSegmentationDetector, RobotFrontend
 from sim_eval.ik import ArmIK, ee_pose_world
 from sim_eval.mcap_log import RolloutLog, read_log
 from sim_eval.oracle import ScriptedChunk
+from sim_eval.probe import grasp_rule_fires, probe_policy, write_probe
 from sim_eval.robot import (
     SEG_ARM,
     SEG_FIRST_OBJECT,
@@ -398,3 +399,38 @@ def test_evaluate_command_rejects_an_unknown_run_in_one_line(data_settings):
     result = CliRunner().invoke(app, ["evaluate", "--run", "run-missing", "--trials", "1"])
     assert result.exit_code == 1
     assert "training run 'run-missing': not in the registry" in result.output
+
+
+class _ReachPolicy:
+    """A policy with a known belief: closed at every chunk step once the hand token is within
+    `reach_m` of the anchor token (both in REF), open before; it plans no motion."""
+
+    def __init__(self, reach_m: float) -> None:
+        self.reach_m = reach_m
+
+    def plan(self, obs):
+        from schemas.constants import TOKEN_REF_T_E, TOKEN_TRANSLATION_SCALE_M
+        from tasks.policy.inference import ActionChunk
+
+        hand, anchor = obs.ict[1, TOKEN_REF_T_E][:3], obs.ict[2, TOKEN_REF_T_E][:3]
+        near = np.linalg.norm(hand - anchor) * TOKEN_TRANSLATION_SCALE_M < self.reach_m
+        grasp = np.zeros((50, 2))
+        grasp[:, 1] = float(near)
+        positions = np.broadcast_to(hand * TOKEN_TRANSLATION_SCALE_M, (50, 2, 3)).copy()
+        rotations = np.broadcast_to(np.eye(3), (50, 2, 3, 3))
+        return ActionChunk(positions, rotations, grasp, grasp > 0.6, obs.ict_mask[:2])
+
+
+def test_probe_pairs_the_policys_beliefs_with_the_oracle_rollout(tmp_path):
+    rows, outcome = probe_policy(_ReachPolicy(0.06), seed=1, params=EvalParams(plan_every=2))
+    assert outcome.success
+    assert [r.time_s for r in rows] == pytest.approx([0.2 * i for i in range(len(rows))])
+    fired = grasp_rule_fires(rows, 11, 0.6)
+    before = rows[: rows.index(fired)]
+    # The belief is about the frontend's lifted anchor, within about 2 cm of the true centre.
+    assert 0.03 < fired.bread_distance_m < 0.08
+    assert all(r.bread_distance_m > 0.03 and r.grasp.max() == 0.0 for r in before)
+    assert not any(r.oracle_closed for r in before)
+    csv_path, png_path = write_probe(rows, tmp_path, 1)
+    assert len(csv_path.read_text().splitlines()) == len(rows) + 1
+    assert png_path.read_bytes()[:4] == b"\x89PNG"
