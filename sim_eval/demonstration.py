@@ -103,6 +103,9 @@ class HandParams(BaseModel):
     approach_height_m: Range = (0.08, 0.18)
     pre_grasp_offset_m: float = Field(0.05, ge=0)  # square half-size around the grasp point
     pre_grasp_yaw_deg: float = Field(40.0, ge=0)  # uniform yaw error at the hover
+    # Where along its long axis the croissant is pinched, from its centre: people do not aim
+    # for the exact middle, and a robot that arrives off-centre must still read as at the grasp.
+    grasp_along_axis_m: float = Field(0.03, ge=0)
     lift_height_m: Range = (0.08, 0.13)
     approach_via_jitter_m: float = 0.05
     grasp_yaw_jitter_deg: float = 12.0
@@ -382,7 +385,8 @@ def script_serve_bread(
         - np.array([0, 0, np.cos(lean)])
     )
     R_grasp = _pinch_rotation(jaw, fingers)
-    grasp_point = croissant.T[:3, 3].copy()
+    along = rng.uniform(-hp.grasp_along_axis_m, hp.grasp_along_axis_m)
+    grasp_point = croissant.T[:3, 3] + along * croissant.T[:3, 0]
     width = croissant.size_m[1]
     open_grasp = opening_for_tip_distance(width * _u(rng, hp.squeeze))
     hover = rng.uniform(-hp.pre_grasp_offset_m, hp.pre_grasp_offset_m, 2)

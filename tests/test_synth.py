@@ -491,13 +491,16 @@ def test_hand_params_refuse_a_rest_opening_that_reads_closed() -> None:
 
 def test_the_hand_hovers_over_the_robots_start_region_before_the_descent() -> None:
     """The pre-grasp hover covers where the robot starts (sim_eval/env.py EnvParams: above the
-    bread, within 5 cm sideways, the jaw yawed): from every side, not only the person's."""
+    bread, within 5 cm sideways, the jaw yawed): from every side, not only the person's; ..."""
     hand, env = HandParams(), EnvParams()
-    offsets, heights, yaws = [], [], []
+    offsets, heights, yaws, along = [], [], [], []
     for seed in range(40):
         rng = np.random.default_rng(seed)
-        keys = script_demonstration(sample_layout("serve_bread", rng), rng).hand_keys
+        layout = sample_layout("serve_bread", rng)
+        keys = script_demonstration(layout, rng).hand_keys
         pre, grasp = keys[3].T_world_pinch, keys[4].T_world_pinch
+        croissant = layout.object("croissant").T
+        along.append((grasp[:3, 3] - croissant[:3, 3]) @ croissant[:3, 0])
         offsets.append(pre[:2, 3] - grasp[:2, 3])
         heights.append(pre[2, 3] - grasp[2, 3])
         yaws.append(Rotation.from_matrix(grasp[:3, :3].T @ pre[:3, :3]).magnitude())
@@ -508,3 +511,6 @@ def test_the_hand_hovers_over_the_robots_start_region_before_the_descent() -> No
     assert min(heights) < env.start_height_m[0] < env.start_height_m[1] <= max(heights) + 0.01
     assert max(yaws) <= np.deg2rad(hand.pre_grasp_yaw_deg) + 1e-6
     assert max(yaws) > np.deg2rad(30.0)
+    # ... and the pinch lands anywhere along the croissant's middle, not only at its centre.
+    assert max(np.abs(along)) <= hand.grasp_along_axis_m + 1e-9
+    assert min(along) < -0.02 and max(along) > 0.02
