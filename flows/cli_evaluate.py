@@ -5,6 +5,8 @@ from __future__ import annotations
 import typer
 
 from flows.cli_app import command, print_rows
+from schemas.constants import CHUNK_SIZE
+from sim_eval.controller import GRASP_HORIZON
 from storage.registry import Registry
 from storage.settings import get_settings
 
@@ -23,8 +25,12 @@ def evaluate_command(
     plan_every: int = typer.Option(
         1, "--plan-every", min=1, help="control cycles per plan (1 = every cycle, paper G.3)"
     ),
-    grasp_horizon: int | None = typer.Option(
-        None, "--grasp-horizon", min=1, help="chunk steps the any-over-horizon grasp rule reads"
+    grasp_horizon: int = typer.Option(
+        GRASP_HORIZON,
+        "--grasp-horizon",
+        min=1,
+        max=CHUNK_SIZE,
+        help=f"chunk steps the any-over-horizon grasp rule reads ({CHUNK_SIZE}: the paper's)",
     ),
 ) -> None:
     """Evaluate a trained policy (or the scripted oracle) on the simulated WidowX AI rig."""
@@ -110,9 +116,9 @@ def probe_command(
         distance = 100 * closes.bread_distance_m
         typer.echo(f"oracle closes at {closes.time_s:.1f} s, {distance:.1f} cm from the bread")
     threshold = params.controller.grasp_threshold
-    for horizon in (11, 26, None):
+    for horizon in (GRASP_HORIZON, params.controller.look_ahead + 1, CHUNK_SIZE):
         row = grasp_rule_fires(rows, horizon, threshold)
-        steps = "whole chunk" if horizon is None else f"steps 0-{horizon - 1}"
+        steps = f"steps 0-{horizon - 1}"
         where = (
             "not before the oracle"
             if row is None

@@ -9,7 +9,7 @@ from __future__ import annotations
 from prefect import flow, get_run_logger, task
 from tqdm import tqdm
 
-from sim_eval.controller import ControllerParams
+from sim_eval.controller import GRASP_HORIZON, ControllerParams
 from sim_eval.evaluate import AgentSpec, EvalParams, EvaluationSummary, run_evaluation
 from storage.evaluations import new_evaluation_id, save_evaluation
 from storage.registry import Registry
@@ -80,7 +80,7 @@ def evaluate(
     first_seed: int = 0,
     workers: int = 1,
     plan_every: int = 1,
-    grasp_horizon: int | None = None,
+    grasp_horizon: int = GRASP_HORIZON,
 ) -> dict:
     """Evaluate a run's policy (or the oracle: policy="oracle") zero-shot on the simulated
     robot; returns the registry row."""

@@ -15,12 +15,13 @@ constants apply here, precisely:
 - **EMA 0.5 on positions, SLERP 0.5 on rotations** between the previous target and the executed
   waypoint.
 - **Safety cage**: each cycle's target moves at most 0.08 m and 0.02 rad from the previous one.
-- **Grasp**: an arm closes when *any* step of the current chunk has a grasp value above 0.6
-  (any-over-horizon rule); with `grasp_latch` it then stays closed for the episode (off by
-  default: Serve Bread must release the bread). `grasp_horizon` (ours; default the whole
-  chunk, as the paper) limits the rule to the first steps: the chunk first shows a human grasp
-  about 1.7 s before it, with the hand still 9-34 cm (median 14) from the bread (measured on
-  the synthetic data); `grasp_horizon=26` closes with the waypoint being executed instead.
+- **Grasp**: an arm closes when *any* of the first `grasp_horizon` steps of the current chunk
+  has a grasp value above 0.6 (any-over-horizon rule); with `grasp_latch` it then stays closed
+  for the episode (off by default: Serve Bread must release the bread). The paper reads the
+  whole chunk (`grasp_horizon=50`); our default reads steps 0-10 (0.37 s ahead). Measured with
+  `humanego probe` along the oracle's rollout: the whole chunk closes at the start pose, 14 cm
+  above the bread (a human hand that far away closes 1.2-2.2 s later, within the 1.67 s
+  chunk), steps 0-25 close 9.5 cm away, steps 0-10 at 4.9 cm, where the oracle closes at 3.5.
 Targets are in REF (the static camera frame); an absent hand's arm is left to hold its home pose.
 """
 
@@ -36,6 +37,8 @@ from scipy.spatial.transform import Rotation
 from schemas.constants import CHUNK_SIZE
 from schemas.geometry import make_T
 
+GRASP_HORIZON = 11  # chunk steps the grasp rule reads by default (module docstring)
+
 
 class ControllerParams(BaseModel):
     """Appendix G.3 / I (Inference) values."""
@@ -46,7 +49,7 @@ class ControllerParams(BaseModel):
     chunk_size: int = Field(CHUNK_SIZE, ge=1)
     grasp_threshold: float = 0.6
     grasp_latch: bool = False
-    grasp_horizon: int | None = Field(None, ge=1)  # chunk steps the any-rule reads; None: all
+    grasp_horizon: int = Field(GRASP_HORIZON, ge=1, le=CHUNK_SIZE)  # steps the any-rule reads
     ema_alpha: float = Field(0.5, gt=0, le=1)
     overlap_smoothing: float = Field(12.0, gt=0)
     max_step_m: float = Field(0.08, gt=0)

@@ -93,11 +93,9 @@ def probe_policy(
         env.close()
 
 
-def grasp_rule_fires(
-    rows: list[ProbeRow], horizon: int | None, threshold: float
-) -> ProbeRow | None:
-    """The first row, before the oracle closes, where the any-over-horizon rule would close
-    (None: it would not close before the oracle does)."""
+def grasp_rule_fires(rows: list[ProbeRow], horizon: int, threshold: float) -> ProbeRow | None:
+    """The first row, before the oracle closes, where the any-over-horizon rule reading chunk
+    steps 0 .. horizon - 1 would close (None: it would not close before the oracle does)."""
     for row in rows:
         if row.oracle_closed or row.phase in GRASP_CLOSED:
             return None

@@ -165,16 +165,16 @@ def test_safety_cage_limits_position_and_rotation_steps():
 def test_gripper_closes_when_any_step_exceeds_the_threshold_and_the_latch_holds_it():
     grasp = np.zeros((50, 2))
     grasp[49, 1] = 0.61
-    ctl = ChunkController()
-    ctl.reset(np.broadcast_to(np.eye(4), (2, 4, 4)).copy())
-    assert ctl.update(_chunk(np.zeros((50, 3)), grasp)).closed.tolist() == [False, True]
+    paper = ChunkController(ControllerParams(grasp_horizon=50))  # the whole chunk
+    paper.reset(np.broadcast_to(np.eye(4), (2, 4, 4)).copy())
+    assert paper.update(_chunk(np.zeros((50, 3)), grasp)).closed.tolist() == [False, True]
     grasp[49, 1] = 0.59
-    assert not ctl.update(_chunk(np.zeros((50, 3)), grasp)).closed.any()
-    near = ChunkController(ControllerParams(grasp_horizon=26))  # up to the executed waypoint
+    assert not paper.update(_chunk(np.zeros((50, 3)), grasp)).closed.any()
+    near = ChunkController()  # the default reads steps 0-10
     near.reset(np.broadcast_to(np.eye(4), (2, 4, 4)).copy())
-    grasp[49, 1] = 0.61
+    grasp[49, 1] = grasp[11, 1] = 0.61
     assert not near.update(_chunk(np.zeros((50, 3)), grasp)).closed.any()
-    grasp[25, 1] = 0.61
+    grasp[10, 1] = 0.61
     assert near.update(_chunk(np.zeros((50, 3)), grasp)).closed[1]
     latched = ChunkController(ControllerParams(grasp_latch=True))
     latched.reset(np.broadcast_to(np.eye(4), (2, 4, 4)).copy())
