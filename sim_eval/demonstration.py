@@ -106,10 +106,6 @@ class HandParams(BaseModel):
     # Where along its long axis the croissant is pinched, from its centre: people do not aim
     # for the exact middle, and a robot that arrives off-centre must still read as at the grasp.
     grasp_along_axis_m: float = Field(0.03, ge=0)
-    # ... nor for its centre height: a pinch from above holds the upper half. The robot's pads
-    # hold it 2.6 cm above the centre (sim_eval/oracle.py grasp_height_m: the fingertips must
-    # clear the table), and a hand held that high above the bread did not read as carrying it.
-    grasp_height_fraction: Range = (0.0, 0.9)  # of the croissant's half height above its centre
     lift_height_m: Range = (0.08, 0.13)
     approach_via_jitter_m: float = 0.05
     grasp_yaw_jitter_deg: float = 12.0
@@ -390,8 +386,7 @@ def script_serve_bread(
     )
     R_grasp = _pinch_rotation(jaw, fingers)
     along = rng.uniform(-hp.grasp_along_axis_m, hp.grasp_along_axis_m)
-    up = _u(rng, hp.grasp_height_fraction) * croissant.size_m[2] / 2
-    grasp_point = croissant.T[:3, 3] + along * croissant.T[:3, 0] + np.array([0.0, 0.0, up])
+    grasp_point = croissant.T[:3, 3] + along * croissant.T[:3, 0]
     width = croissant.size_m[1]
     open_grasp = opening_for_tip_distance(width * _u(rng, hp.squeeze))
     hover = rng.uniform(-hp.pre_grasp_offset_m, hp.pre_grasp_offset_m, 2)
@@ -413,7 +408,7 @@ def script_serve_bread(
 
     lift = grasp_point + np.array([0.0, 0.0, _u(rng, hp.lift_height_m)])
     place_xy = plate.T[:2, 3] + rng.uniform(-hp.place_offset_m, hp.place_offset_m, 2)
-    place_z = table_h + 0.6 * PLATE_THICKNESS + croissant.size_m[2] / 2 + up + 0.002
+    place_z = table_h + 0.6 * PLATE_THICKNESS + croissant.size_m[2] / 2 + 0.002
     place = np.array([*place_xy, place_z])
     above_place = place + np.array([0.0, 0.0, lift[2] - grasp_point[2]])
     R_place = _rotz(np.deg2rad(_u(rng, hp.place_yaw_deg))) @ R_grasp

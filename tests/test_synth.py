@@ -491,9 +491,9 @@ def test_hand_params_refuse_a_rest_opening_that_reads_closed() -> None:
 
 def test_the_hand_hovers_over_the_robots_start_region_before_the_descent() -> None:
     """The pre-grasp hover covers where the robot starts (sim_eval/env.py EnvParams: above the
-    bread, within 5 cm sideways, the jaw yawed), from every side; the pinch point varies."""
+    bread, within 5 cm sideways, the jaw yawed): from every side, not only the person's; ..."""
     hand, env = HandParams(), EnvParams()
-    offsets, heights, yaws, along, above = [], [], [], [], []
+    offsets, heights, yaws, along = [], [], [], []
     for seed in range(40):
         rng = np.random.default_rng(seed)
         layout = sample_layout("serve_bread", rng)
@@ -501,8 +501,6 @@ def test_the_hand_hovers_over_the_robots_start_region_before_the_descent() -> No
         pre, grasp = keys[3].T_world_pinch, keys[4].T_world_pinch
         croissant = layout.object("croissant").T
         along.append((grasp[:3, 3] - croissant[:3, 3]) @ croissant[:3, 0])
-        half_height = layout.object("croissant").size_m[2] / 2
-        above.append((grasp[2, 3] - croissant[2, 3]) / half_height)
         offsets.append(pre[:2, 3] - grasp[:2, 3])
         heights.append(pre[2, 3] - grasp[2, 3])
         yaws.append(Rotation.from_matrix(grasp[:3, :3].T @ pre[:3, :3]).magnitude())
@@ -516,4 +514,3 @@ def test_the_hand_hovers_over_the_robots_start_region_before_the_descent() -> No
     # ... and the pinch lands anywhere along the croissant's middle, not only at its centre.
     assert max(np.abs(along)) <= hand.grasp_along_axis_m + 1e-9
     assert min(along) < -0.02 and max(along) > 0.02
-    assert 0.0 <= min(above) < 0.2 and 0.7 < max(above) <= hand.grasp_height_fraction[1] + 1e-9
