@@ -162,7 +162,8 @@ def test_croissant_moves_only_while_pinched_and_ends_on_plate() -> None:
         poses = demo.object_poses(t)
         croissant, plate = poses["croissant"], poses["plate"]
         moved = np.r_[False, np.linalg.norm(np.diff(croissant[:, :3, 3], axis=0), axis=-1) > 1e-9]
-        moved |= np.r_[False, rotation_angle(croissant[1:, :3, :3], croissant[:-1, :3, :3]) > 1e-9]
+        # arccos resolves angles of identical rotations to about 3e-8 rad, not to 0
+        moved |= np.r_[False, rotation_angle(croissant[1:, :3, :3], croissant[:-1, :3, :3]) > 1e-6]
         grasped = demo.grasped(t)
         assert not (moved & ~grasped & ~np.r_[False, grasped[:-1]]).any(), seed
         assert moved.any()
