@@ -233,6 +233,12 @@ def start_frontend(env: RobotEnv, obs: RobotObservation) -> RobotFrontend:
     return frontend
 
 
+def frontend_step(frontend: RobotFrontend, obs: RobotObservation) -> FrontendOutput:
+    """One cycle's policy inputs from an observation: the arm masked by its segmentation."""
+    mask = frontend.arm_mask(obs.segmentation, ARM_LABELS)
+    return frontend.step(obs.rgb, mask, obs.T_cam_ee, obs.gripper_opening, obs.gripper_closed)
+
+
 def run_trial(
     env: RobotEnv, agent: Agent, seed: int, out_dir: Path, params: EvalParams
 ) -> TrialResult:
@@ -259,10 +265,7 @@ def run_trial(
             start = time.perf_counter()
             inputs = None
             if frontend is not None:
-                mask = frontend.arm_mask(obs.segmentation, ARM_LABELS)
-                inputs = frontend.step(
-                    obs.rgb, mask, obs.T_cam_ee, obs.gripper_opening, obs.gripper_closed
-                )
+                inputs = frontend_step(frontend, obs)
             t1 = time.perf_counter()
             if cycles % params.plan_every == 0:
                 chunk = agent.plan(obs, inputs)

@@ -16,6 +16,7 @@ from __future__ import annotations
 import csv
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -23,10 +24,18 @@ from schemas.constants import HANDS
 from schemas.geometry import invert_T
 from sim_eval.controller import ChunkController
 from sim_eval.env import RobotCommand, RobotEnv
-from sim_eval.evaluate import ARM_LABELS, EvalParams, get_condition, start_frontend
+from sim_eval.evaluate import (
+    EvalParams,
+    TrainedAgent,
+    frontend_step,
+    get_condition,
+    start_frontend,
+)
 from sim_eval.oracle import GRASP_CLOSED, PHASES, ServeBreadOracle
 from sim_eval.success import Outcome
-from tasks.policy.inference import Observation, Policy
+
+if TYPE_CHECKING:  # torch loads only when a trained policy runs
+    from tasks.policy.inference import Policy
 
 STEPS_SHOWN = (0, 10, 25, 49)  # chunk steps the CSV and the plot show
 
@@ -56,18 +65,14 @@ def probe_policy(
         controller = ChunkController(params.controller)
         controller.reset(obs.T_cam_ee)
         frontend = start_frontend(env, obs)
+        agent = TrainedAgent(policy)
         rows: list[ProbeRow] = []
         cycle, done, info = 0, False, {}
         while not done:
-            inputs = frontend.step(
-                obs.rgb, frontend.arm_mask(obs.segmentation, ARM_LABELS),
-                obs.T_cam_ee, obs.gripper_opening, obs.gripper_closed,
-            )  # fmt: skip
+            inputs = frontend_step(frontend, obs)
             targets = controller.update(oracle.plan(obs))
             if cycle % params.plan_every == 0:
-                chunk = policy.plan(
-                    Observation(inputs.image, inputs.ict, inputs.ict_mask, inputs.anchor_uv)
-                )
+                chunk = agent.plan(obs, inputs)
                 T_cam_bread = (
                     invert_T(env.robot.T_world_cam) @ env.object_poses_world()[env.task_spec.anchor]
                 )

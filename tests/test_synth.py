@@ -492,7 +492,8 @@ def test_hand_params_refuse_a_rest_opening_that_reads_closed() -> None:
 
 def test_the_hand_hovers_over_the_robots_start_region_before_the_descent() -> None:
     """The pre-grasp hover covers where the robot starts (sim_eval/env.py EnvParams: above the
-    bread, within 5 cm sideways, the jaw yawed): from every side, not only the person's; ..."""
+    bread, within 5 cm sideways, the jaw yawed), from every side, and the pinch lands
+    anywhere along the croissant's middle, not only at its centre."""
     hand, env = HandParams(), EnvParams()
     offsets, heights, yaws, along = [], [], [], []
     for seed in range(40):
@@ -512,6 +513,5 @@ def test_the_hand_hovers_over_the_robots_start_region_before_the_descent() -> No
     assert min(heights) < env.start_height_m[0] < env.start_height_m[1] <= max(heights) + 0.01
     assert max(yaws) <= np.deg2rad(hand.pre_grasp_yaw_deg) + 1e-6
     assert max(yaws) > np.deg2rad(30.0)
-    # ... and the pinch lands anywhere along the croissant's middle, not only at its centre.
     assert max(np.abs(along)) <= hand.grasp_along_axis_m + 1e-9
     assert min(along) < -0.02 and max(along) > 0.02
