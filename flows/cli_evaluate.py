@@ -32,6 +32,11 @@ def evaluate_command(
         max=CHUNK_SIZE,
         help=f"chunk steps the any-over-horizon grasp rule reads ({CHUNK_SIZE}: the paper's)",
     ),
+    independent_cage: bool = typer.Option(
+        False,
+        "--independent-cage",
+        help="cut position and rotation steps separately in the safety cage (default: together)",
+    ),
 ) -> None:
     """Evaluate a trained policy (or the scripted oracle) on the simulated WidowX AI rig."""
     import os
@@ -64,6 +69,7 @@ def evaluate_command(
             workers=workers,
             plan_every=plan_every,
             grasp_horizon=grasp_horizon,
+            couple_cage=not independent_cage,
         )
     typer.echo(
         f"evaluation {row['id']}: {row['successes']}/{row['trials']} succeeded "

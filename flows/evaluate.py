@@ -81,6 +81,7 @@ def evaluate(
     workers: int = 1,
     plan_every: int = 1,
     grasp_horizon: int = GRASP_HORIZON,
+    couple_cage: bool = True,
 ) -> dict:
     """Evaluate a run's policy (or the oracle: policy="oracle") zero-shot on the simulated
     robot; returns the registry row."""
@@ -99,7 +100,7 @@ def evaluate(
         first_seed=first_seed,
         workers=workers,
         plan_every=plan_every,
-        controller=ControllerParams(grasp_horizon=grasp_horizon),
+        controller=ControllerParams(grasp_horizon=grasp_horizon, couple_cage=couple_cage),
     )
     evaluation_id = new_evaluation_id()
     out_dir = str(settings.path("evals") / evaluation_id)

@@ -15,6 +15,12 @@ constants apply here, precisely:
 - **EMA 0.5 on positions, SLERP 0.5 on rotations** between the previous target and the executed
   waypoint.
 - **Safety cage**: each cycle's target moves at most 0.08 m and 0.02 rad from the previous one.
+  The paper gives the two limits, not how a step that exceeds one is cut. By default
+  (`couple_cage`) the whole step shrinks by the same fraction, so the target stays on the path
+  from the previous target to the wanted pose; cut independently, a position step the cage
+  lets through while it holds the rotation back arrives at a pose no plan contained: a
+  policy whose plan turned the jaw 30 degrees on the way down put the open fingers on the
+  croissant with the jaw still 15-25 degrees off.
 - **Grasp**: an arm closes when *any* of the first `grasp_horizon` steps of the current chunk
   has a grasp value above 0.6 (any-over-horizon rule); with `grasp_latch` it then stays closed
   for the episode (off by default: Serve Bread must release the bread). The paper reads the
@@ -54,6 +60,7 @@ class ControllerParams(BaseModel):
     overlap_smoothing: float = Field(12.0, gt=0)
     max_step_m: float = Field(0.08, gt=0)
     max_step_rad: float = Field(0.02, gt=0)
+    couple_cage: bool = True  # one shrink factor for position and rotation (docstring)
 
 
 @dataclass
@@ -150,6 +157,8 @@ class ChunkController:
             axis=-1,
         )
         scale_R = np.minimum(1.0, p.max_step_rad / np.maximum(angle, 1e-12))
+        if p.couple_cage:
+            scale_p = scale_R = np.minimum(scale_p, scale_R)
         self.target_p = np.where(
             active[:, None], self.target_p + step * scale_p[:, None], self.target_p
         )

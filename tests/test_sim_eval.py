@@ -9,7 +9,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from schemas.geometry import make_T, rotation_angle
+from schemas.geometry import rotation_angle
 from schemas.task_specs import SERVE_BREAD
 from sim_eval.controller import ChunkController, ControllerParams, waypoint_indices
 from sim_eval.env import RobotEnv
@@ -149,16 +149,31 @@ def test_first_target_is_the_ema_of_the_look_ahead_step_inside_the_cage():
     assert not out.caged.any()
 
 
-def test_safety_cage_limits_position_and_rotation_steps():
-    ctl = ChunkController()
+def _turning_chunk(distance_m: float):
+    """Every step `distance_m` away along the diagonal, turned 90 degrees about z."""
+    chunk = _chunk(np.full((50, 3), distance_m / np.sqrt(3)))
+    chunk.rotations[:, 1] = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    return chunk
+
+
+def test_safety_cage_limits_position_and_rotation_steps_independently():
+    ctl = ChunkController(ControllerParams(couple_cage=False))
     ctl.reset(np.broadcast_to(np.eye(4), (2, 4, 4)).copy())
-    chunk = _chunk(np.full((50, 3), 1.0))
-    chunk.rotations[:, 1] = make_T(
-        np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]), np.zeros(3)
-    )[:3, :3]
-    out = ctl.update(chunk)
+    out = ctl.update(_turning_chunk(2.0))
     assert np.linalg.norm(out.T_ref_ee[1, :3, 3]) == pytest.approx(0.08)
     assert rotation_angle(out.T_ref_ee[1, :3, :3], np.eye(3)) == pytest.approx(0.02)
+    assert out.caged[1]
+
+
+def test_coupled_cage_shrinks_position_and_rotation_by_the_same_fraction():
+    ctl = ChunkController()
+    ctl.reset(np.broadcast_to(np.eye(4), (2, 4, 4)).copy())
+    # EMA 0.5: the wanted step is 5 cm and 45 degrees; the rotation limit cuts it to 0.02 rad,
+    # and the position moves the same fraction of its 5 cm, not the whole 5 cm.
+    out = ctl.update(_turning_chunk(0.1))
+    fraction = 0.02 / (np.pi / 4)
+    assert rotation_angle(out.T_ref_ee[1, :3, :3], np.eye(3)) == pytest.approx(0.02)
+    assert np.linalg.norm(out.T_ref_ee[1, :3, 3]) == pytest.approx(0.05 * fraction)
     assert out.caged[1]
 
 
