@@ -96,10 +96,11 @@ class HandParams(BaseModel):
     speed_scale: Range = (0.8, 1.25)
     transport_speed_mps: Range = (0.06, 0.09)  # slow enough to stay MANIP (E.2: 0.15 m/s)
     # The pre-grasp hover before the final descent. The robot starts anywhere above the bread
-    # (appendix D.2; sim_eval/env.py EnvParams: 12-18 cm up, within 5 cm sideways, the jaw
-    # up to 50 degrees off), so the demonstrations hover over the same region, from every side,
-    # with a yaw error the hand corrects on the way down: a policy trained only on approaches
-    # from the person's side overshot a robot that starts behind the bread and stopped there.
+    # (appendix D.2; sim_eval/env.py EnvParams: the EE point 9.5-15.5 cm up, within 5 cm
+    # sideways, the jaw up to 50 degrees off), so the demonstrations hover over the same region,
+    # from every side, with a yaw error the hand corrects on the way down: a policy trained
+    # only on approaches from the person's side overshot a robot that starts behind the bread
+    # and stopped there.
     approach_height_m: Range = (0.08, 0.18)
     pre_grasp_offset_m: float = Field(0.05, ge=0)  # square half-size around the grasp point
     pre_grasp_yaw_deg: float = Field(40.0, ge=0)  # uniform yaw error at the hover

@@ -36,7 +36,7 @@ class EnvParams(BaseModel):
     control_hz: float = Field(10.0, gt=0)  # appendix G.3: the loop runs at ~10 Hz
     settle_s: float = Field(0.3, ge=0)  # objects settle before the first observation
     # D.2: "the right arm starts from an arbitrary, non-aligned pose above the bread".
-    start_height_m: tuple[float, float] = (0.12, 0.18)
+    start_height_m: tuple[float, float] = (0.095, 0.155)  # EE point above the bread centre
     start_offset_m: float = Field(0.05, ge=0)  # horizontal jitter of the start point
     start_yaw_deg: tuple[float, float] = (-50.0, 50.0)  # jaw axis relative to the bread's
     start_tilt_deg: tuple[float, float] = (0.0, 15.0)

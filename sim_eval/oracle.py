@@ -35,7 +35,7 @@ class OracleParams(BaseModel):
     turn_radps: float = Field(0.2, gt=0)  # the safety cage: 0.02 rad per 10 Hz cycle
     fps: float = POLICY_FPS  # chunk step rate, as the dataset's
     chunk_size: int = CHUNK_SIZE
-    grasp_height_m: float = 0.048  # EE point above the table: fingertips just clear of it
+    grasp_height_m: float = 0.0205  # EE point above the table: fingertips 7 mm clear of it
     approach_height_m: float = 0.10
     lift_height_m: float = 0.12
     place_clearance_m: float = 0.015  # bread bottom above the plate at release

@@ -13,8 +13,11 @@ synthetic human demonstrations render) and attaches, with `MjSpec.attach_body`:
 End-effector frame (paper eq. ee_position / ee_orientation, the frame policy actions use):
 x = jaw opening axis, y = forward (wrist -> fingers), z = x × y, origin between the finger
 pads. On the WidowX the carriages slide along the `ee_site` frame's y and the fingers point
-along its x, so R_site_ee = [y_site | x_site | -z_site]; the origin is the centre of the finger
-pad boxes, read from the model (`_site_to_ee`).
+along its x, so R_site_ee = [y_site | x_site | -z_site]. The origin is the point between the
+pads' fingertip ends, read from the model (`_site_to_ee`): the human EE point is the fingertip
+midpoint (paper 3.2), which pinches a croissant at about its mid-height, and so does this
+point when the fingertips just clear the table. At the pads' centre, 2.75 cm further up the
+fingers, the robot held the bread 2.6 cm above the point where every human hand had held it.
 """
 
 from __future__ import annotations
@@ -191,17 +194,19 @@ def _asset_hfov_deg() -> float:
 
 
 def _site_to_ee(model: mujoco.MjModel, data: mujoco.MjData, arm: ArmIndex) -> np.ndarray:
-    """T_site_ee: origin at the mean of the finger pad boxes (site frame, on the jaw axis)."""
+    """T_site_ee: origin on the jaw axis at the finger pad boxes' fingertip end (site frame;
+    a pad box's long axis is its local x, along the fingers, which point along site +x)."""
     mujoco.mj_forward(model, data)
     T_world_site = make_T(data.site_xmat[arm.site].reshape(3, 3), data.site_xpos[arm.site])
-    pads = []
+    pads, half_lengths = [], []
     for g in range(model.ngeom):
         body = model.body(model.geom_bodyid[g]).name
         is_pad = model.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX and model.geom_size[g, 0] > 0.02
         if body.startswith(f"{arm.side}_carriage") and is_pad:
             pads.append(data.geom_xpos[g])
+            half_lengths.append(model.geom_size[g, 0])
     centre_site = invert_T(T_world_site) @ np.append(np.mean(pads, axis=0), 1.0)
-    return make_T(R_SITE_EE, np.array([centre_site[0], 0.0, 0.0]))
+    return make_T(R_SITE_EE, np.array([centre_site[0] + np.mean(half_lengths), 0.0, 0.0]))
 
 
 def _arm_index(model: mujoco.MjModel, side: str, home_q: tuple[float, ...]) -> ArmIndex:
