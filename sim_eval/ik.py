@@ -24,7 +24,11 @@ NOMINAL_ELBOWS = ((1.0, 1.0), (1.5, 1.6), (0.6, 0.5))
 
 class IKParams(BaseModel):
     damping: float = Field(0.03, gt=0)  # λ of damped least squares
-    rotation_weight_m: float = Field(0.1, gt=0)  # metres per radian in the error norm
+    # Metres per radian in the error norm. At 0.1, a policy's target beyond the elbow's limit
+    # (a near bread, fingers leaning as a human's do) stalled 3.5-4.9 cm short of its position
+    # with 4-6 degrees of rotation error; at 0.03 the same targets end 0.6-0.9 cm short with
+    # 3-4 degrees, and a reachable pose still converges to both tolerances.
+    rotation_weight_m: float = Field(0.03, gt=0)
     max_iterations: int = Field(60, ge=1)
     position_tolerance_m: float = Field(5e-4, gt=0)
     rotation_tolerance_rad: float = Field(5e-3, gt=0)
