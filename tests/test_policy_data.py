@@ -44,8 +44,8 @@ def test_chunks_are_the_next_k_frames_and_masked_past_the_episode_end(data, norm
     assert valid_steps[1, :10].all() and not valid_steps[1, 10:].any()
     assert valid_steps[2, :1].all() and not valid_steps[2, 1:].any()
     # Past the end, targets never leak frames of the next episode.
-    last = norm.normalise_actions(data.action[end - 1], hand_positions(data.ict[end - 10]))
-    np.testing.assert_allclose(batch["action"][1, 9], last, atol=1e-6)
+    decoded = norm.denormalise_actions(batch["action"][1], batch["hand_pos"][1])
+    np.testing.assert_allclose(decoded[9], data.action[end - 1], atol=1e-5)
     assert not batch["object_motion_mask"][1, 10:].any()
     assert not batch["trace_2d_mask"][1, 10:].any()
     # Latent consistency looks K frames ahead: only the first frame's target exists.
@@ -58,7 +58,9 @@ def test_absent_left_hand_is_masked_and_only_positions_are_normalised(data, norm
     assert not batch["action_mask"][0, :, :10].any() and batch["action_mask"][0, :, 10:].all()
     raw = data.action[5:55]
     np.testing.assert_allclose(batch["action"][0, :, 13:20], raw[:, 13:20])  # 6D rot + grasp
-    offset = batch["action"][0][:, POS_DIMS[3:]] * norm.hand_pos_std[1] + norm.hand_pos_mean[1]
+    offset = (
+        batch["action"][0][:, POS_DIMS[3:]] * norm.hand_pos_std[:, 1] + norm.hand_pos_mean[:, 1]
+    )
     np.testing.assert_allclose(offset + batch["hand_pos"][0, 1], raw[:, 10:13], atol=1e-5)
     np.testing.assert_allclose(offset[0], 0.0, atol=1e-5)  # the chunk starts at the hand
 
@@ -70,12 +72,15 @@ def test_relative_and_absolute_normalisers_decode_to_the_same_ref_positions(data
         batch = make_batch(data, norm, frames, None, AugmentConfig())
         decoded = norm.denormalise_actions(batch["action"], batch["hand_pos"])
         np.testing.assert_allclose(decoded[:, 0], data.action[frames], atol=1e-5)
-    # Relative offsets are standardised over the training frames: about unit spread.
+    # Relative offsets are standardised per chunk step over the training frames: about unit
+    # spread at the last step, where the hand has moved centimetres; exactly zero at step 0.
     rel = make_batch(
         data, Normalizer.for_data(data), data.frames("train")[::7], None, AugmentConfig()
     )
-    right = rel["action"][..., POS_DIMS[3:]][rel["action_mask"][..., POS_DIMS[3:]].all(-1)]
-    assert 0.5 < right.std() < 2.0
+    whole = rel["action_mask"][..., POS_DIMS[3:]].all((-1, -2))  # chunks inside the episode
+    right = rel["action"][whole][..., POS_DIMS[3:]]  # (B, K, 3)
+    assert 0.6 < right[:, -1].std() < 1.5
+    np.testing.assert_allclose(right[:, 0], 0.0, atol=1e-5)
 
 
 def test_random_crop_moves_the_2d_targets_with_the_image():

@@ -49,6 +49,9 @@ POS_DIMS = np.r_[ACTION_POS[0], ACTION_POS[1]]  # (6,) position dims of the 20-D
 ROT_DIMS = np.r_[ACTION_ROT[0], ACTION_ROT[1]]  # (12,)
 GRASP_DIMS = np.array(ACTION_GRASP)  # (2,)
 _STD_FLOOR_M = 1e-3  # a constant feature must not blow up the normalisation
+# Per-step offsets: the first steps' spread is the hand-token state noise (2 mm, AugmentConfig),
+# which the network cannot predict; standardised by less, it would dominate the loss.
+_STEP_STD_FLOOR_M = 0.01
 
 
 def hand_positions(ict: np.ndarray) -> np.ndarray:
@@ -64,11 +67,14 @@ class Normalizer:
     parameterisation): a chunk's positions are offsets from the current hand position, so the
     network need not copy the hand's absolute position through attention, and an error in the
     first steps of a chunk no longer scales with how far the hand is from the dataset mean.
-    Decoded targets are still absolute REF positions.
+    The offsets are standardised per chunk step: one spread for all 50 steps (the far steps'
+    several centimetres) left 12.7 mm of sampling error at step 0, where the true offset is
+    zero. Decoded targets are still absolute REF positions.
     """
 
-    hand_pos_mean: np.ndarray  # (2, 3) metres: of the offsets (relative) or positions, REF
-    hand_pos_std: np.ndarray  # (2, 3)
+    # Metres, REF: (K, 2, 3) per chunk step of the offsets (relative), or (2, 3) of positions.
+    hand_pos_mean: np.ndarray
+    hand_pos_std: np.ndarray
     anchor_pos_mean: np.ndarray  # (3,)
     anchor_pos_std: np.ndarray  # (3,)
     relative: bool = True
@@ -88,12 +94,13 @@ class Normalizer:
             raise HumanEgoError(f"{file}: {missing}: missing (mean and std expected)") from None
         if action_mean.shape != (ACTION_DIM,) or object_mean.shape != (MAX_OBJECTS * POSE9,):
             raise HumanEgoError(f"{file}: action/object_poses stats: wrong length")
-        hand_mean, hand_std = action_mean[POS_DIMS], action_std[POS_DIMS]
+        hand_mean, hand_std = action_mean[POS_DIMS], np.maximum(action_std[POS_DIMS], _STD_FLOOR_M)
         if relative:
             hand_mean, hand_std = _offset_stats(data)
+            hand_std = np.maximum(hand_std, _STEP_STD_FLOOR_M)
         return cls(
-            hand_pos_mean=hand_mean.reshape(2, 3),
-            hand_pos_std=np.maximum(hand_std, _STD_FLOOR_M).reshape(2, 3),
+            hand_pos_mean=hand_mean.reshape(*hand_mean.shape[:-1], 2, 3),
+            hand_pos_std=hand_std.reshape(*hand_std.shape[:-1], 2, 3),
             anchor_pos_mean=object_mean[:3],
             anchor_pos_std=np.maximum(object_std[:3], _STD_FLOOR_M),
             relative=relative,
@@ -117,14 +124,20 @@ class Normalizer:
         origin = hands.reshape(*hands.shape[:-2], 6)
         return origin[..., None, :] if ndim > origin.ndim else origin
 
+    def _hand_stats(self, steps: int) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and std broadcastable to (..., steps, 6): per step (relative) or shared."""
+        mean, std = self.hand_pos_mean.reshape(-1, 6), self.hand_pos_std.reshape(-1, 6)
+        if len(mean) == 1:
+            return mean, std
+        return mean[:steps], std[:steps]
+
     def normalise_actions(self, action: np.ndarray, hands: np.ndarray | None = None) -> np.ndarray:
-        """(..., K, 20) REF actions -> positions standardised (offsets from `hands` (..., 2, 3)
-        when relative), rotations and grasp unchanged."""
+        """(..., K, 20) REF actions, K from step 0 of a chunk -> positions standardised
+        (offsets from `hands` (..., 2, 3) when relative), rotations and grasp unchanged."""
         out = action.copy()
         origin = self._origin(hands, action.ndim)
-        out[..., POS_DIMS] = (action[..., POS_DIMS] - origin - self.hand_pos_mean.ravel()) / (
-            self.hand_pos_std.ravel()
-        )
+        mean, std = self._hand_stats(action.shape[-2])
+        out[..., POS_DIMS] = (action[..., POS_DIMS] - origin - mean) / std
         return out
 
     def denormalise_actions(
@@ -132,24 +145,23 @@ class Normalizer:
     ) -> np.ndarray:
         out = action.copy()
         origin = self._origin(hands, action.ndim)
-        out[..., POS_DIMS] = (
-            action[..., POS_DIMS] * self.hand_pos_std.ravel() + self.hand_pos_mean.ravel() + origin
-        )
+        mean, std = self._hand_stats(action.shape[-2])
+        out[..., POS_DIMS] = action[..., POS_DIMS] * std + mean + origin
         return out
 
 
 def _offset_stats(data: PolicyData) -> tuple[np.ndarray, np.ndarray]:
-    """(6,) mean and std of action position minus current hand position, over the K steps of
-    every training frame's chunk (inside its episode, hand present)."""
+    """(K, 6) mean and std per chunk step of action position minus current hand position,
+    over every training frame's chunk (inside its episode, hand present)."""
     rows = data.frames("train")
     ahead, valid = data.chunk_rows(rows, CHUNK_SIZE)
     positions = data.action[:, POS_DIMS]
     offsets = positions[ahead] - hand_positions(data.ict[rows]).reshape(-1, 1, 6)
     present = data.action_mask[:, POS_DIMS][ahead] & valid[..., None]
     present &= data.ict_mask[rows][:, None, np.repeat([0, 1], 3)]
-    count = np.maximum(present.sum((0, 1)), 1)
-    mean = (offsets * present).sum((0, 1)) / count
-    var = (((offsets - mean) ** 2) * present).sum((0, 1)) / count
+    count = np.maximum(present.sum(0), 1)
+    mean = (offsets * present).sum(0) / count
+    var = (((offsets - mean) ** 2) * present).sum(0) / count
     return mean.astype(np.float32), np.sqrt(var).astype(np.float32)
 
 
