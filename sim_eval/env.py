@@ -106,6 +106,7 @@ class RobotEnv:
         self.robot: RobotModel | None = None
         self.times = StepTimes()
         self.segmentation = True  # the frontend's arm mask; the oracle does without
+        self.ik_error_m = np.zeros(2)  # the last `ik_targets` call's position residual per arm
         self._renderer: mujoco.Renderer | None = None
 
     # --- episode -------------------------------------------------------------------------------
@@ -265,14 +266,22 @@ class RobotEnv:
         """(2, 6) joint targets: camera-frame EE targets through each arm's hand–eye extrinsic
         to its base, then DLS IK from the last joint targets; an inactive arm holds home."""
         q = np.empty((2, 6))
+        self.ik_error_m = np.zeros(2)
         for h, (side, arm) in enumerate(self.robot.arms.items()):
             if not active[h]:
                 q[h] = arm.home_q
                 continue
             T_base_ee = self.robot.T_base_cam(side) @ T_cam_ee[h]
             T_world_ee = arm.T_world_base @ T_base_ee  # the IK works in the model's world
-            q[h] = self.ik[side].solve(T_world_ee, self._q_target[h], restarts=False).q
+            result = self.ik[side].solve(T_world_ee, self._q_target[h], restarts=False)
+            q[h], self.ik_error_m[h] = result.q, result.position_error_m
         return q
+
+    def ground_truth(self, obs: RobotObservation) -> dict[str, object]:
+        """The MCAP log's `/ground_truth` message (sim_eval/mcap_log.py) for this cycle."""
+        T_cam_world = invert_T(self.robot.T_world_cam)
+        objects = {name: T_cam_world @ T for name, T in self.object_poses_world().items()}
+        return {"T_ref_objects": objects, "T_ref_ee": obs.T_cam_ee, "ik_error_m": self.ik_error_m}
 
     def close(self) -> None:
         if self._renderer is not None:

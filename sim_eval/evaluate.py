@@ -281,6 +281,7 @@ def run_trial(
             rollout.cycle(
                 obs.time_s, obs.q, obs.gripper_opening, targets.T_ref_ee, targets.closed,
                 targets.caged, _executed_action(chunk, controller), obs.rgb,
+                env.ground_truth(obs),
             )  # fmt: skip
             t4 = time.perf_counter()
             obs, done, info = env.step(RobotCommand(q, targets.closed))

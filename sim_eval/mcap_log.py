@@ -4,6 +4,9 @@ JSON-encoded channels with a JSON schema each:
 - `/joint_states`: time, arm joint positions (2, 6), gripper openings (2,), every cycle;
 - `/ee_targets`: the controller's per-arm EE targets in REF (2, 4, 4), closed flags, caged flags;
 - `/actions`: the plan's executed chunk waypoint per arm (position, 6D rotation, grasp);
+- `/ground_truth`: what the policy does not see, every cycle: the true object poses and the
+  forward-kinematics EE poses in REF, and the IK's position residual per arm (a target the
+  arm cannot reach shows here, not as a policy error);
 - `/camera/rgb`: JPEG frames (base64) at a low rate (`camera_every` cycles);
 - `/outcome`: the trial's verdict, once.
 """
@@ -20,7 +23,7 @@ import numpy as np
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
-TOPICS = ("/joint_states", "/ee_targets", "/actions", "/camera/rgb", "/outcome")
+TOPICS = ("/joint_states", "/ee_targets", "/actions", "/ground_truth", "/camera/rgb", "/outcome")
 
 
 def _schema(topic: str) -> dict[str, Any]:
@@ -68,13 +71,16 @@ class RolloutLog:
         caged: np.ndarray,
         action: np.ndarray,
         rgb: np.ndarray,
+        truth: dict[str, Any],
     ) -> None:
-        """Log one control cycle (camera frames only every `camera_every` cycles)."""
+        """Log one control cycle (camera frames only every `camera_every` cycles); `truth` is
+        the `/ground_truth` message."""
         self.write("/joint_states", time_s, {"q": q, "gripper_opening": gripper_opening})
         self.write(
             "/ee_targets", time_s, {"T_ref_ee": T_ref_ee_target, "closed": closed, "caged": caged}
         )
         self.write("/actions", time_s, {"action": action})
+        self.write("/ground_truth", time_s, truth)
         if self._cycle % self.camera_every == 0:
             ok, jpeg = cv2.imencode(
                 ".jpg", rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality]

@@ -293,10 +293,12 @@ def test_mcap_log_reads_back_with_the_mcap_reader(tmp_path):
                 0.1 * i, np.zeros((2, 6)), np.ones(2), np.broadcast_to(np.eye(4), (2, 4, 4)),
                 np.array([False, i > 1]), np.zeros(2, bool), np.zeros((2, 10)),
                 np.zeros((240, 320, 3), np.uint8),
+                {"T_ref_objects": {"croissant": np.eye(4)}, "ik_error_m": np.array([0.0, i])},
             )  # fmt: skip
         log.write("/outcome", 0.4, {"success": True})
     topics = read_log(path)
     assert len(topics["/joint_states"]) == 4 and len(topics["/camera/rgb"]) == 2
+    assert topics["/ground_truth"][2][1]["ik_error_m"] == [0.0, 2.0]
     assert topics["/ee_targets"][3][1]["closed"] == [False, True]
     assert topics["/joint_states"][1][0] == 100_000_000
     assert topics["/outcome"][0][1] == {"success": True}
@@ -332,6 +334,13 @@ def test_oracle_serves_the_bread_through_the_controller(tmp_path):
     assert summary.successes == 3
     topics = read_log(tmp_path / "trial-0000.mcap")
     assert topics["/outcome"][0][1]["success"]
+    # The oracle plans only reachable poses: the IK meets each target within a centimetre, and
+    # the logged true croissant ends up on the plate (REF positions, 13 cm plate radius).
+    truth = [message for _, message in topics["/ground_truth"]]
+    assert max(max(m["ik_error_m"]) for m in truth) < 0.01
+    end = np.array(truth[-1]["T_ref_objects"]["croissant"])[:3, 3]
+    plate = np.array(truth[-1]["T_ref_objects"]["plate"])[:3, 3]
+    assert np.linalg.norm(end - plate) < 0.13
     assert (tmp_path / "trial-0000.mp4").stat().st_size > 0
 
 
