@@ -24,11 +24,14 @@ NOMINAL_ELBOWS = ((1.0, 1.0), (1.5, 1.6), (0.6, 0.5))
 
 class IKParams(BaseModel):
     damping: float = Field(0.03, gt=0)  # λ of damped least squares
-    # Metres per radian in the error norm. At 0.1, a policy's target beyond the elbow's limit
-    # (a near bread, fingers leaning as a human's do) stalled 3.5-4.9 cm short of its position
-    # with 4-6 degrees of rotation error; at 0.03 the same targets end 0.6-0.9 cm short with
-    # 3-4 degrees, and a reachable pose still converges to both tolerances.
-    rotation_weight_m: float = Field(0.03, gt=0)
+    rotation_weight_m: float = Field(0.03, gt=0)  # metres per radian in the error norm
+    # A pose the arm cannot meet whole (a near bread, fingers leaning as a human's do, the
+    # elbow at its limit) is solved again with the fingers' tilt (rotation about horizontal
+    # axes) weighted this little, keeping the position and the jaw's yaw, which decide a
+    # top-down grasp. With one weight of 0.1 for all axes, the arm stalled 3.5-4.9 cm short
+    # of such targets; with 0.03, 1.2-3.3 cm short and 2-7 degrees of yaw off; relaxed, under
+    # 1 mm and 0 degrees, giving up 8-20 degrees of tilt.
+    tilt_weight_m: float = Field(0.005, gt=0)
     max_iterations: int = Field(60, ge=1)
     position_tolerance_m: float = Field(5e-4, gt=0)
     rotation_tolerance_rad: float = Field(5e-3, gt=0)
@@ -76,6 +79,10 @@ class ArmIK:
         elbow-up poses turned towards the target; the best result is returned. Tracking a
         stream of targets passes `restarts=False`: a restart may jump to another branch."""
         result = self._solve(T_world_ee_target, q_start)
+        if not result.converged:
+            relaxed = self._solve(T_world_ee_target, result.q, self.params.tilt_weight_m)
+            if relaxed.position_error_m < result.position_error_m:
+                result = relaxed
         if result.converged or not restarts:
             return result
         p_base = invert_T(self.arm.T_world_base) @ np.append(T_world_ee_target[:3, 3], 1.0)
@@ -91,11 +98,16 @@ class ArmIK:
                 break
         return result
 
-    def _solve(self, T_world_ee_target: np.ndarray, q_start: np.ndarray) -> IKResult:
+    def _solve(
+        self, T_world_ee_target: np.ndarray, q_start: np.ndarray, tilt_weight_m: float | None = None
+    ) -> IKResult:
+        """DLS from `q_start`; rotation about the world's horizontal axes weighted
+        `tilt_weight_m` (default: as the vertical, `rotation_weight_m`)."""
         p, arm, model, data = self.params, self.arm, self.robot.model, self.data
         q = np.clip(np.asarray(q_start, dtype=np.float64), arm.q_lower, arm.q_upper)
         R_target = T_world_ee_target[:3, :3]
-        w = p.rotation_weight_m
+        tilt = p.rotation_weight_m if tilt_weight_m is None else tilt_weight_m
+        w = np.array([tilt, tilt, p.rotation_weight_m])
         pos_err, rot_err = np.inf, np.inf
         for _ in range(p.max_iterations):
             data.qpos[arm.qpos] = q
@@ -108,7 +120,7 @@ class ArmIK:
                 break
             mujoco.mj_comPos(model, data)
             mujoco.mj_jac(model, data, self._jacp, self._jacr, T[:3, 3], self._body)
-            J = np.vstack([self._jacp[:, arm.dof], w * self._jacr[:, arm.dof]])  # (6, 6)
+            J = np.vstack([self._jacp[:, arm.dof], w[:, None] * self._jacr[:, arm.dof]])
             e = np.concatenate([e_pos, w * e_rot])
             dq = J.T @ np.linalg.solve(J @ J.T + p.damping**2 * np.eye(6), e)
             dq = np.clip(dq, -p.max_step_rad, p.max_step_rad)

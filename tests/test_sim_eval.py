@@ -15,7 +15,7 @@ from sim_eval.controller import ChunkController, ControllerParams, waypoint_indi
 from sim_eval.env import RobotEnv
 from sim_eval.evaluate import AgentSpec, EvalParams, run_evaluation, wilson_interval
 from sim_eval.frontend import OracleSegmentationDetector, RobotFrontend
-from sim_eval.ik import ArmIK, ee_pose_world
+from sim_eval.ik import ArmIK, IKParams, ee_pose_world
 from sim_eval.mcap_log import RolloutLog, read_log
 from sim_eval.oracle import ScriptedChunk
 from sim_eval.probe import grasp_rule_fires, probe_policy, write_probe
@@ -105,6 +105,26 @@ def test_ik_reaches_a_reachable_pose_within_a_millimetre(robot):
     reached = ee_pose_world(robot, data, arm)
     assert np.linalg.norm(reached[:3, 3] - target[:3, 3]) < 1e-3
     assert rotation_angle(reached[:3, :3], target[:3, :3]) < 0.01
+
+
+def test_ik_gives_up_tilt_not_position_or_yaw_on_a_pose_past_the_elbow_limit(robot):
+    from scipy.spatial.transform import Rotation
+
+    data = mujoco.MjData(robot.model)
+    arm = robot.arms["right"]
+    folded = np.array([-0.57, 2.5, 2.36, -1.2, 0.44, 1.0])  # the elbow (joint 3) at its limit
+    data.qpos[arm.qpos] = folded
+    mujoco.mj_kinematics(robot.model, data)
+    target = ee_pose_world(robot, data, arm)
+    target[:3, :3] = Rotation.from_rotvec([0.0, np.deg2rad(25), 0.0]).as_matrix() @ target[:3, :3]
+    whole = ArmIK(robot, "right", IKParams(tilt_weight_m=0.03)).solve(target, folded, False)
+    relaxed = ArmIK(robot, "right").solve(target, folded, restarts=False)
+    assert not whole.converged and whole.position_error_m > 0.02  # one weight: 2.7 cm short
+    assert relaxed.position_error_m < 0.002
+    data.qpos[arm.qpos] = relaxed.q
+    mujoco.mj_kinematics(robot.model, data)
+    error = Rotation.from_matrix(target[:3, :3] @ ee_pose_world(robot, data, arm)[:3, :3].T)
+    assert abs(error.as_rotvec()[2]) < np.deg2rad(1)  # the jaw's yaw is kept
 
 
 def test_ee_frame_is_between_the_pads_x_across_the_jaws_y_towards_the_fingers(robot):
