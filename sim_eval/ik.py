@@ -3,8 +3,9 @@
 Damped least squares on the 6 arm joints (DESIGN.md 10 allows mink or DLS; six joints and one
 frame task need nothing more): iterate dq = Jᵀ (J Jᵀ + λ² I)⁻¹ e on a scratch `MjData`, where
 e stacks the EE point's position error and the rotation error (axis-angle), clamp to the joint
-limits, stop when both are below tolerance. The EE frame is `RobotModel.T_site_ee` on the
-arm's `ee_site` (sim_eval/robot.py).
+limits, stop when both are below tolerance. A target that cannot be met whole is solved again
+with the fingers' tilt nearly free (`IKParams.tilt_weight_m`): position and jaw yaw come first.
+The EE frame is `RobotModel.T_site_ee` on the arm's `ee_site` (sim_eval/robot.py).
 """
 
 from __future__ import annotations
