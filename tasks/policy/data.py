@@ -94,10 +94,14 @@ class Normalizer:
             raise HumanEgoError(f"{file}: {missing}: missing (mean and std expected)") from None
         if action_mean.shape != (ACTION_DIM,) or object_mean.shape != (MAX_OBJECTS * POSE9,):
             raise HumanEgoError(f"{file}: action/object_poses stats: wrong length")
-        hand_mean, hand_std = action_mean[POS_DIMS], np.maximum(action_std[POS_DIMS], _STD_FLOOR_M)
         if relative:
             hand_mean, hand_std = _offset_stats(data)
             hand_std = np.maximum(hand_std, _STEP_STD_FLOOR_M)
+        else:
+            hand_mean, hand_std = (
+                action_mean[POS_DIMS],
+                np.maximum(action_std[POS_DIMS], _STD_FLOOR_M),
+            )
         return cls(
             hand_pos_mean=hand_mean.reshape(*hand_mean.shape[:-1], 2, 3),
             hand_pos_std=hand_std.reshape(*hand_std.shape[:-1], 2, 3),
@@ -125,10 +129,9 @@ class Normalizer:
         return origin[..., None, :] if ndim > origin.ndim else origin
 
     def _hand_stats(self, steps: int) -> tuple[np.ndarray, np.ndarray]:
-        """Mean and std broadcastable to (..., steps, 6): per step (relative) or shared."""
+        """Mean and std broadcastable to (..., steps, 6): the first `steps` per-step rows
+        (relative), or the one shared row."""
         mean, std = self.hand_pos_mean.reshape(-1, 6), self.hand_pos_std.reshape(-1, 6)
-        if len(mean) == 1:
-            return mean, std
         return mean[:steps], std[:steps]
 
     def normalise_actions(self, action: np.ndarray, hands: np.ndarray | None = None) -> np.ndarray:
