@@ -7,6 +7,11 @@
 One `step` is one control cycle (10 Hz of simulated time, appendix G.3): the joint position
 targets are interpolated linearly across the cycle's physics steps, then the static camera
 renders RGB and a segmentation (depth on request: the frontend needs it once per episode).
+`reset` also leaves `scene_observation`, an RGB-D frame of the settled scene with the arms at
+home, taken before the task arm moves to its start pose above the bread: the frontend finds and
+lifts the objects in it, as the human side triangulates them from a sweep that no hand hides
+(appendix E.1). Lifted from the first observation instead, the bread was 2.7-4.4 cm off in 3 of
+10 seeds where the gripper hid part of it.
 `info["outcome"]` is the task check's verdict once the episode is decided (sim_eval/success.py).
 The environment also exposes the true object poses; only the scripted oracle and the success
 check read them.
@@ -107,6 +112,7 @@ class RobotEnv:
         self.times = StepTimes()
         self.segmentation = True  # the frontend's arm mask; the oracle does without
         self.ik_error_m = np.zeros(2)  # the last `ik_targets` call's position residual per arm
+        self.scene_observation: RobotObservation | None = None  # set by `reset`
         self._renderer: mujoco.Renderer | None = None
 
     # --- episode -------------------------------------------------------------------------------
@@ -119,17 +125,15 @@ class RobotEnv:
         self._renderer = mujoco.Renderer(self.model, robot.height, robot.width)
         self.ik = {side: ArmIK(robot, side) for side in HANDS}
         self._closed = np.zeros(2, dtype=bool)
-        q_start = {side: arm.home_q for side, arm in robot.arms.items()}
+        q_home = {side: arm.home_q for side, arm in robot.arms.items()}
+        q_start = dict(q_home)
         for side in self.task_spec.arms:
             q_start[side] = self._start_pose(side, rng)
-        for side, arm in robot.arms.items():
-            self.data.qpos[arm.qpos] = q_start[side]
-            self.data.ctrl[arm.actuators] = q_start[side]
-            self.data.qpos[arm.gripper_qpos] = GRIPPER_MAX_M
-            self.data.ctrl[arm.gripper_actuator] = GRIPPER_MAX_M
-        mujoco.mj_forward(self.model, self.data)
-        self._q_target = np.stack([q_start[s] for s in HANDS])
+        # The objects settle with the arms at home, where the scene capture sees them whole.
+        self._place_arms(q_home)
         self._simulate(self._q_target, self.params.settle_s)
+        self.scene_observation = self.observe(depth=True)
+        self._place_arms(q_start)
         self.data.time = 0.0
         self.check = ServeBreadCheck(self.params.success)
         self._body = {o.name: self.model.body(o.name).id for o in layout.objects}
@@ -138,6 +142,17 @@ class RobotEnv:
             np.nonzero(robot.geom_labels == 2)[0]
         )
         return self.observe(depth=True)
+
+    def _place_arms(self, q: dict[str, np.ndarray]) -> None:
+        """Put each arm at rest at joint positions `q`, grippers open."""
+        for side, arm in self.robot.arms.items():
+            self.data.qpos[arm.qpos] = q[side]
+            self.data.qvel[arm.dof] = 0.0
+            self.data.ctrl[arm.actuators] = q[side]
+            self.data.qpos[arm.gripper_qpos] = GRIPPER_MAX_M
+            self.data.ctrl[arm.gripper_actuator] = GRIPPER_MAX_M
+        mujoco.mj_forward(self.model, self.data)
+        self._q_target = np.stack([q[s] for s in HANDS])
 
     def _start_pose(self, side: str, rng: np.random.Generator) -> np.ndarray:
         """IK for a random reachable pose above the anchor object (appendix D.2); a far

@@ -221,10 +221,11 @@ def _executed_action(chunk: Chunk, controller: ChunkController) -> np.ndarray:
     )
 
 
-def start_frontend(env: RobotEnv, obs: RobotObservation) -> RobotFrontend:
+def start_frontend(env: RobotEnv) -> RobotFrontend:
     """The robot frontend of an episode just reset, its objects found by the ORACLE
-    segmentation detector (simulation only)."""
-    robot = env.robot
+    segmentation detector (simulation only) in the reset's scene capture, where the arms are
+    at home and hide no object (`RobotEnv.reset`)."""
+    robot, obs = env.robot, env.scene_observation
     frontend = RobotFrontend(env.task_spec, robot.K, robot.T_world_cam)
     prompts = {o.prompt: SEG_FIRST_OBJECT + i for i, o in enumerate(env.task_spec.objects)}
     oracle = OracleSegmentationDetector(obs.segmentation, prompts)
@@ -253,7 +254,7 @@ def run_trial(
     frontend = None
     if agent.needs_frontend:
         start = time.perf_counter()
-        frontend = start_frontend(env, obs)
+        frontend = start_frontend(env)
         times["frontend_s"] += time.perf_counter() - start
     out_dir.mkdir(parents=True, exist_ok=True)
     mp4, mcap = out_dir / f"trial-{seed:04d}.mp4", out_dir / f"trial-{seed:04d}.mcap"

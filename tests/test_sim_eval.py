@@ -282,19 +282,28 @@ def test_bread_still_carried_at_the_limit_is_a_timeout():
 
 def test_frontend_lifts_objects_by_depth_and_builds_tokens_and_image(env_obs):
     env, obs = env_obs
-    robot = env.robot
+    robot, scene = env.robot, env.scene_observation
     frontend = RobotFrontend(SERVE_BREAD, robot.K, robot.T_world_cam)
     prompts = {o.prompt: SEG_FIRST_OBJECT + i for i, o in enumerate(SERVE_BREAD.objects)}
-    oracle = OracleSegmentationDetector(obs.segmentation, prompts)
-    arm_mask = frontend.arm_mask(obs.segmentation, tuple(SEG_ARM.values()))
-    objects = frontend.start(obs.rgb, obs.depth_m, arm_mask, oracle, oracle)
+    oracle = OracleSegmentationDetector(scene.segmentation, prompts)
+    objects = frontend.start(
+        scene.rgb, scene.depth_m, frontend.arm_mask(scene.segmentation, tuple(SEG_ARM.values())),
+        oracle, oracle,
+    )  # fmt: skip
     truth = env.object_poses_world()
     T_cam_world = np.linalg.inv(robot.T_world_cam)
     for lifted, name in zip(objects, ["croissant", "plate"], strict=True):
         true_cam = (T_cam_world @ truth[name])[:3, 3]
-        # Visible-surface bias, and the start pose hides part of the bread behind the arm.
-        assert np.linalg.norm(lifted.T_cam_obj[:3, 3] - true_cam) < 0.04
+        # Only the visible-surface bias (about 1.5 cm towards the camera): in this seed's first
+        # observation the arm's start pose hides part of the bread, which moved the centroid of
+        # what is left 3.3 cm; the scene capture has the arms at home.
+        assert np.linalg.norm(lifted.T_cam_obj[:3, 3] - true_cam) < 0.02
         assert len(lifted.keypoints_obj) >= 16
+    bread = SEG_FIRST_OBJECT + [o.name for o in SERVE_BREAD.objects].index("croissant")
+    assert np.count_nonzero(scene.segmentation == bread) > np.count_nonzero(
+        obs.segmentation == bread
+    )
+    arm_mask = frontend.arm_mask(obs.segmentation, tuple(SEG_ARM.values()))
     out = frontend.step(obs.rgb, arm_mask, obs.T_cam_ee, obs.gripper_opening, obs.gripper_closed)
     assert out.image.shape == (240, 320, 3) and out.image.dtype == np.uint8
     assert out.ict_mask[:4].tolist() == [False, True, True, True]  # right arm, bread, plate
