@@ -109,6 +109,46 @@ def test_augmented_batch_moves_anchor_and_trace_together(data, norm):
     assert aug["image"].dtype == np.uint8 and aug["image"].shape == (8, 240, 320, 3)
 
 
+def test_ref_shift_moves_every_ref_pose_together_and_keeps_the_hand_object_blocks(data, norm):
+    quiet = {
+        "substep_p": 0.0, "target_pos_noise_m": 0.0, "target_rot_noise_deg": 0.0,
+        "state_noise_pos": 0.0, "state_noise_rot": 0.0, "state_noise_grasp": 0.0,
+    }  # fmt: skip
+    frames = data.frames("train")[::9][:16]
+    plain = make_batch(data, norm, frames, None, AugmentConfig())
+    moved = make_batch(data, norm, frames, np.random.default_rng(3), AugmentConfig(**quiet))
+    still = make_batch(
+        data, norm, frames, np.random.default_rng(3),
+        AugmentConfig(**quiet, ref_shift_m=0.0, ref_rotation_deg=0.0),
+    )  # fmt: skip
+    np.testing.assert_allclose(still["ict"], plain["ict"], atol=1e-6)
+    np.testing.assert_allclose(moved["ict"][..., 10:], plain["ict"][..., 10:], atol=1e-6)
+    mask = plain["ict_mask"]
+    shift = np.linalg.norm(moved["hand_pos"] - plain["hand_pos"], axis=-1)[mask[:, :2]]
+    assert 0.01 < shift.mean() < 0.2  # up to 10 cm along each axis
+
+    # Entity-to-entity geometry is unchanged: REF distances between the tokens' positions.
+    def distances(ict):
+        p = ict[..., 1:4] * 0.5
+        return np.linalg.norm(p[:, :, None] - p[:, None], axis=-1)
+
+    both = mask[:, :, None] & mask[:, None]
+    np.testing.assert_allclose(
+        distances(moved["ict"])[both], distances(plain["ict"])[both], atol=1e-5
+    )
+
+    # The chunk moves with the hand: each step's offset from the hand keeps its length.
+    def offset_lengths(batch):
+        ref = norm.denormalise_actions(batch["action"], batch["hand_pos"])[..., POS_DIMS]
+        offsets = ref.reshape(*ref.shape[:-1], 2, 3) - batch["hand_pos"][:, None]
+        return np.linalg.norm(offsets, axis=-1)
+
+    present = plain["action_mask"][..., POS_DIMS].reshape(*plain["action_mask"].shape[:-1], 2, 3)
+    np.testing.assert_allclose(
+        offset_lengths(moved)[present[..., 0]], offset_lengths(plain)[present[..., 0]], atol=1e-5
+    )
+
+
 def test_augmentations_are_fresh_each_epoch_and_repeat_for_the_same_seed(data, norm):
     frames = data.frames("train")
 

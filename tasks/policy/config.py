@@ -79,6 +79,14 @@ class AugmentConfig(_Strict):
     target_pos_noise_m: float = 0.001
     target_rot_noise_deg: float = 0.5
     substep_p: float = 0.5
+    # A random rigid change of REF per sample (not in the paper; ours): every REF pose of the
+    # sample (tokens, actions, object motion) moves as if the camera had stood up to
+    # `ref_shift_m` away along each of its axes, turned by N(0, `ref_rotation_deg`). The
+    # hand–object blocks do not change. 45 demonstrations span few REFs; without it a policy
+    # read the absolute REF position: on the robot, moving the whole scene 10 cm in REF turned
+    # its grasp decision from 0.91 to 0.16 at the same hand–bread geometry.
+    ref_shift_m: float = Field(0.10, ge=0.0)
+    ref_rotation_deg: float = Field(3.0, ge=0.0)
     # State-noise injection on hand tokens: the paper gives no values; ours, in token units
     # (translations are metres / 0.5, so 0.004 is 2 mm).
     state_noise_pos: float = 0.004

@@ -385,6 +385,40 @@ def _small_rotations(rng: np.random.Generator, shape: tuple[int, ...], sigma_rad
     return np.eye(3) + np.sin(theta) * K + (1 - np.cos(theta)) * (K @ K)
 
 
+def _move_poses(R: np.ndarray, t: np.ndarray, pose9: np.ndarray, scale: float = 1.0) -> None:
+    """In place: (B, ..., 9) poses [translation / scale, 6D] -> T @ pose for (B, 3, 3), (B, 3)."""
+    lead = (slice(None),) + (None,) * (pose9.ndim - 2)
+    Rb, tb = R[lead], t[lead]
+    pose9[..., :3] = (np.einsum("...ij,...j->...i", Rb, pose9[..., :3] * scale) + tb) / scale
+    for cols in (slice(3, 6), slice(6, 9)):
+        pose9[..., cols] = np.einsum("...ij,...j->...i", Rb, pose9[..., cols])
+
+
+def shift_ref(
+    rng: np.random.Generator,
+    cfg: AugmentConfig,
+    ict: np.ndarray,
+    ict_mask: np.ndarray,
+    action: np.ndarray,
+    action_mask: np.ndarray,
+    anchor: np.ndarray,
+) -> None:
+    """In place: one random rigid change of REF per sample (AugmentConfig.ref_shift_m) applied
+    to the tokens' REF poses (B, S, E, 29), the actions (B, K, 20) and the anchor poses
+    (B, K, 9); absent entries stay zero."""
+    B = len(ict)
+    R = _small_rotations(rng, (B,), math.radians(cfg.ref_rotation_deg))
+    t = rng.uniform(-cfg.ref_shift_m, cfg.ref_shift_m, (B, 3))
+    poses = ict[..., 1:10]
+    _move_poses(R, t, poses, TOKEN_TRANSLATION_SCALE_M)
+    ict[..., 1:10] = np.where(ict_mask[..., None], poses, 0.0)
+    for dims in (np.r_[ACTION_POS[h], ACTION_ROT[h]] for h in range(2)):
+        hand = action[..., dims]
+        _move_poses(R, t, hand)
+        action[..., dims] = np.where(action_mask[..., dims], hand, 0.0)
+    _move_poses(R, t, anchor)
+
+
 # --- batches ----------------------------------------------------------------------------------
 
 
@@ -428,6 +462,8 @@ def make_batch(
     anchor_mask = both(data.anchor_mask)[:, :K] & valid[:, :K]
 
     if augment:
+        shift_ref(rng, cfg, ict_all, ict_mask_all, action, action_mask, anchor)
+        ict, ict_mask = ict_all[:, 0], ict_mask_all[:, 0]
         # Target noise (appendix F.1 ii): 1 mm on positions, 0.5 degrees on rotations.
         action[..., POS_DIMS] += rng.standard_normal((B, K, 6)) * cfg.target_pos_noise_m
         R = _small_rotations(rng, (B, K, 2), math.radians(cfg.target_rot_noise_deg))
