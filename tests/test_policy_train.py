@@ -106,6 +106,10 @@ def test_policy_plans_a_denormalised_chunk_from_one_observation(small_dataset, u
     assert np.all(np.abs(chunk.positions[:, 1]) < 5.0)  # metres in REF, not normalised units
     again = policy.plan(obs)  # the plan noise is fixed at load time
     np.testing.assert_array_equal(again.positions, chunk.positions)
+    assert not policy.noise.any()  # x0 = 0 by default; the paper's one draw on request
+    drawn = Policy.load(uninterrupted.run_dir, noise_seed=0)
+    assert drawn.noise.abs().mean() > 0.5
+    assert not np.allclose(drawn.plan(obs).positions, chunk.positions)
 
 
 def test_observation_with_a_wrong_shape_is_one_clear_error(uninterrupted):

@@ -3,8 +3,14 @@
     policy = Policy.load(run_dir_or_checkpoint)
     chunk = policy.plan(Observation(image=rgb, ict=tokens, ict_mask=mask, anchor_uv=uv))
 
-One plan encodes the observation once and integrates 20 Euler steps from a noise sample drawn
-once at load time (fixed seed). Positions are denormalised to REF metres, rotations decoded by
+One plan encodes the observation once and integrates 20 Euler steps from a fixed noise: by
+default x0 = 0, the centre of the noise distribution; `noise_seed=N` draws it once at load time
+as the paper does (appendix G.3). A fixed draw is the same quantile of the policy's conditional
+distribution at every cycle, so it is a constant bias in closed loop: with seed 0, a cpu-small
+policy's chunk at the look-ahead step lay 2-3 cm off its sample mean in each axis on training
+frames above the bread (16 draws: 1.5-2 cm spread), and the robot drifted sideways and stopped
+short of the bread; from x0 = 0 the plan matched the human motion and the arm went down to it.
+Positions are denormalised to REF metres, rotations decoded by
 normalise-then-Gram–Schmidt, and the grasp is the sampled grasp channel itself, in the {0, 1}
 space it was trained in; `closed` applies the 0.6 threshold to that same value.
 """
@@ -31,8 +37,6 @@ from tasks.policy.config import PolicyConfig
 from tasks.policy.data import Normalizer, hand_positions
 from tasks.policy.flow_matching import sample_chunk
 from tasks.policy.model import Context, PolicyModel
-
-PLAN_NOISE_SEED = 0
 
 
 @dataclass(frozen=True)
@@ -63,22 +67,35 @@ class Policy:
     """A trained policy with its EMA weights, normalisation and fixed plan noise."""
 
     def __init__(
-        self, model: PolicyModel, config: PolicyConfig, norm: Normalizer, device: torch.device
+        self,
+        model: PolicyModel,
+        config: PolicyConfig,
+        norm: Normalizer,
+        device: torch.device,
+        noise_seed: int | None = None,
     ) -> None:
         self.model = model.eval().to(device)
         self.config, self.norm, self.device = config, norm, device
-        generator = torch.Generator().manual_seed(PLAN_NOISE_SEED)
-        self.noise = torch.randn(1, model.horizon, ACTION_DIM, generator=generator).to(device)
+        shape = (1, model.horizon, ACTION_DIM)
+        if noise_seed is None:
+            self.noise = torch.zeros(shape, device=device)
+        else:
+            generator = torch.Generator().manual_seed(noise_seed)
+            self.noise = torch.randn(shape, generator=generator).to(device)
 
     @classmethod
-    def load(cls, path: Path | str, device: str | torch.device = "cpu") -> Policy:
-        """Load a run folder or checkpoint folder (the EMA weights)."""
+    def load(
+        cls, path: Path | str, device: str | torch.device = "cpu", noise_seed: int | None = None
+    ) -> Policy:
+        """Load a run folder or checkpoint folder (the EMA weights); `noise_seed`: see the
+        module docstring."""
         folder = checkpoint_dir(Path(path))
         state = read_state(folder)
         config = PolicyConfig.model_validate(state["config"])
         model = PolicyModel(config.model)
         model.load_state_dict(load_weights(folder, "ema"))
-        return cls(model, config, Normalizer.from_json(state["normalizer"]), torch.device(device))
+        norm = Normalizer.from_json(state["normalizer"])
+        return cls(model, config, norm, torch.device(device), noise_seed)
 
     def inputs(self, obs: Observation) -> dict[str, torch.Tensor]:
         """The model's input batch of one observation, validated."""
