@@ -28,6 +28,11 @@ constants apply here, precisely:
   `humanego probe` along the oracle's rollout: the whole chunk closes at the start pose, 14 cm
   above the bread (a human hand that far away closes 1.2-2.2 s later, within the 1.67 s
   chunk), steps 0-25 close 9.5 cm away, steps 0-10 at 4.9 cm, where the oracle closes at 3.5.
+- **Release** (`release_at_waypoint`, ours: the paper states the closing rule only): a closed
+  arm opens when the step being executed (the first waypoint, chunk step 25) plans it open. By
+  the any-rule it would open only when all of steps 0-10 did, and step 0 restates the observed
+  closed state: a policy holding the bread over the plate planned the release 21-25 steps
+  ahead at every cycle, and the gripper never opened.
 Targets are in REF (the static camera frame); an absent hand's arm is left to hold its home pose.
 """
 
@@ -56,6 +61,7 @@ class ControllerParams(BaseModel):
     grasp_threshold: float = 0.6
     grasp_latch: bool = False
     grasp_horizon: int = Field(GRASP_HORIZON, ge=1, le=CHUNK_SIZE)  # steps the any-rule reads
+    release_at_waypoint: bool = True  # a closed arm opens by the executed step (docstring)
     ema_alpha: float = Field(0.5, gt=0, le=1)
     overlap_smoothing: float = Field(12.0, gt=0)
     max_step_m: float = Field(0.08, gt=0)
@@ -129,8 +135,12 @@ class ChunkController:
         new_R = np.asarray(chunk.rotations, dtype=np.float64)[self._index]
         self._traj_p, self._traj_R = self._blend(new_p, new_R)
         self._active = np.asarray(chunk.hand_mask, dtype=bool)
-        grasp = np.asarray(chunk.grasp)[: p.grasp_horizon]
-        closed = np.any(grasp > p.grasp_threshold, axis=0) & self._active
+        grasp = np.asarray(chunk.grasp)
+        closed = np.any(grasp[: p.grasp_horizon] > p.grasp_threshold, axis=0)
+        if p.release_at_waypoint:
+            holding = grasp[self._index[0]] > p.grasp_threshold
+            closed = np.where(self._closed, holding, closed)
+        closed &= self._active
         if p.grasp_latch:
             self._latched |= closed
             closed = closed | self._latched

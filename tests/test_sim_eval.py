@@ -217,6 +217,21 @@ def test_gripper_closes_when_any_step_exceeds_the_threshold_and_the_latch_holds_
     assert latched.update(_chunk(np.zeros((50, 3)))).closed[1]
 
 
+def test_closed_gripper_opens_when_the_executed_step_plans_it_open():
+    def grasp_until(step: int) -> np.ndarray:
+        grasp = np.zeros((50, 2))
+        grasp[:step, 1] = 1.0
+        return grasp
+
+    for release_at_waypoint, opens in ((True, True), (False, False)):
+        ctl = ChunkController(ControllerParams(release_at_waypoint=release_at_waypoint))
+        ctl.reset(np.broadcast_to(np.eye(4), (2, 4, 4)).copy())
+        assert ctl.update(_chunk(np.zeros((50, 3)), grasp_until(50))).closed[1]
+        assert ctl.update(_chunk(np.zeros((50, 3)), grasp_until(30))).closed[1]  # step 25 held
+        # Released 21 steps ahead: steps 0-10 still closed, the executed step 25 open.
+        assert ctl.update(_chunk(np.zeros((50, 3)), grasp_until(21))).closed[1] != opens
+
+
 def test_overlap_blend_moves_gradually_from_the_old_plan_to_the_new():
     ctl = ChunkController(ControllerParams(ema_alpha=1.0))
     ctl.reset(np.broadcast_to(np.eye(4), (2, 4, 4)).copy())
