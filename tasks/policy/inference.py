@@ -7,7 +7,7 @@ One plan encodes the observation once and integrates 20 Euler steps from a fixed
 default x0 = 0, the centre of the noise distribution; `noise_seed=N` draws it once at load time
 as the paper does (appendix G.3). A fixed draw is the same quantile of the policy's conditional
 distribution at every cycle, so it is a constant bias in closed loop: with seed 0, a cpu-small
-policy's chunk at the look-ahead step lay 2-3 cm off its sample mean in each axis on training
+policy's chunk at the look-ahead step lay 1-4 cm off its sample mean per axis on training
 frames above the bread (16 draws: 1.5-2 cm spread), and the robot drifted sideways and stopped
 short of the bread; from x0 = 0 the plan matched the human motion and the arm went down to it.
 Positions are denormalised to REF metres, rotations decoded by
