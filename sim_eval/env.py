@@ -112,7 +112,7 @@ class RobotEnv:
         self.times = StepTimes()
         self.segmentation = True  # the frontend's arm mask; the oracle does without
         self.ik_error_m = np.zeros(2)  # the last `ik_targets` call's position residual per arm
-        self.scene_observation: RobotObservation | None = None  # set by `reset`
+        self.scene_observation: RobotObservation | None = None  # `reset`, with segmentation
         self._renderer: mujoco.Renderer | None = None
 
     # --- episode -------------------------------------------------------------------------------
@@ -132,7 +132,8 @@ class RobotEnv:
         # The objects settle with the arms at home, where the scene capture sees them whole.
         self._place_arms(q_home)
         self._simulate(self._q_target, self.params.settle_s)
-        self.scene_observation = self.observe(depth=True)
+        # Only the frontend reads it (the oracle, without segmentation, does not).
+        self.scene_observation = self.observe(depth=True) if self.segmentation else None
         self._place_arms(q_start)
         self.data.time = 0.0
         self.check = ServeBreadCheck(self.params.success)
@@ -141,7 +142,7 @@ class RobotEnv:
         self._arm_geoms = set(np.nonzero(robot.geom_labels == 1)[0]) | set(
             np.nonzero(robot.geom_labels == 2)[0]
         )
-        return self.observe(depth=True)
+        return self.observe()
 
     def _place_arms(self, q: dict[str, np.ndarray]) -> None:
         """Put each arm at rest at joint positions `q`, grippers open."""

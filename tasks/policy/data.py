@@ -402,10 +402,12 @@ def shift_ref(
     action: np.ndarray,
     action_mask: np.ndarray,
     anchor: np.ndarray,
+    anchor_mask: np.ndarray,
 ) -> None:
     """In place: one random rigid change of REF per sample (AugmentConfig.ref_shift_m) applied
     to the tokens' REF poses (B, S, E, 29), the actions (B, K, 20) and the anchor poses
-    (B, K, 9); absent entries stay zero."""
+    (B, K, 9), each with its mask: absent tokens and actions stay zero, absent anchor poses are
+    left as they are."""
     B = len(ict)
     R = _small_rotations(rng, (B,), math.radians(cfg.ref_rotation_deg))
     t = rng.uniform(-cfg.ref_shift_m, cfg.ref_shift_m, (B, 3))
@@ -416,7 +418,9 @@ def shift_ref(
         hand = action[..., dims]
         _move_poses(R, t, hand)
         action[..., dims] = np.where(action_mask[..., dims], hand, 0.0)
-    _move_poses(R, t, anchor)
+    moved = anchor.copy()
+    _move_poses(R, t, moved)
+    anchor[:] = np.where(anchor_mask[..., None], moved, anchor)
 
 
 # --- batches ----------------------------------------------------------------------------------
@@ -462,7 +466,7 @@ def make_batch(
     anchor_mask = both(data.anchor_mask)[:, :K] & valid[:, :K]
 
     if augment:
-        shift_ref(rng, cfg, ict_all, ict_mask_all, action, action_mask, anchor)
+        shift_ref(rng, cfg, ict_all, ict_mask_all, action, action_mask, anchor, anchor_mask)
         ict, ict_mask = ict_all[:, 0], ict_mask_all[:, 0]
         # Target noise (appendix F.1 ii): 1 mm on positions, 0.5 degrees on rotations.
         action[..., POS_DIMS] += rng.standard_normal((B, K, 6)) * cfg.target_pos_noise_m
