@@ -29,15 +29,18 @@ def _cpu_small_agent():
     import numpy as np
     import torch
 
-    from sim_eval.evaluate import TrainedAgent
+    from sim_eval.evaluate import EvalParams, TrainedAgent
     from tasks.policy.config import resolve_config
     from tasks.policy.data import Normalizer
     from tasks.policy.inference import Policy
     from tasks.policy.model import PolicyModel
 
+    threads = EvalParams().torch_threads  # as an evaluation's trial processes run
     run = os.environ.get("HUMANEGO_BENCH_RUN")
     if run:
-        return TrainedAgent.load(Path(run))
+        return TrainedAgent.load(Path(run), threads)
+    if threads:
+        torch.set_num_threads(threads)
     config = resolve_config("cpu-small")
     norm = Normalizer(
         hand_pos_mean=np.zeros((2, 3), np.float32),

@@ -100,9 +100,14 @@ class TrainedAgent:
         self.policy = policy  # a tasks.policy.inference.Policy
 
     @classmethod
-    def load(cls, run_dir: Path) -> TrainedAgent:
-        from tasks.policy.inference import Policy  # torch: only when a trained policy runs
+    def load(cls, run_dir: Path, torch_threads: int | None = None) -> TrainedAgent:
+        """`torch_threads`: this process's intra-op threads (EvalParams.torch_threads)."""
+        import torch  # only when a trained policy runs
 
+        from tasks.policy.inference import Policy
+
+        if torch_threads:
+            torch.set_num_threads(torch_threads)
         return cls(Policy.load(run_dir))
 
     def reset(self, env: RobotEnv) -> None:
@@ -122,12 +127,12 @@ class AgentSpec(BaseModel):
     kind: Literal["oracle", "trained"] = "oracle"
     run_dir: str | None = None
 
-    def make(self) -> Agent:
+    def make(self, torch_threads: int | None = None) -> Agent:
         if self.kind == "oracle":
             return OracleAgent()
         if self.run_dir is None:
             raise HumanEgoError("a trained policy needs a run folder (--run ID)")
-        return TrainedAgent.load(Path(self.run_dir))
+        return TrainedAgent.load(Path(self.run_dir), torch_threads)
 
 
 class EvalParams(BaseModel):
@@ -142,6 +147,9 @@ class EvalParams(BaseModel):
     plan_every: int = Field(1, ge=1)
     controller: ControllerParams = Field(default_factory=ControllerParams)
     env: EnvParams = Field(default_factory=EnvParams)
+    # Torch threads per trial process (None: torch's default, one per core). One: two workers
+    # on 2 cores with torch's 2 threads each made a cycle 1.6x slower (benchmarks/bench_eval.py).
+    torch_threads: int | None = Field(1, ge=1)
 
     @property
     def seeds(self) -> list[int]:
@@ -313,7 +321,7 @@ def _run_seeds(
     spec: AgentSpec, seeds: list[int], out_dir: Path, params: EvalParams
 ) -> list[TrialResult]:
     env = RobotEnv(params.task, get_condition(params.condition), params=params.env)
-    agent = spec.make()
+    agent = spec.make(params.torch_threads)
     try:
         return [run_trial(env, agent, seed, out_dir, params) for seed in seeds]
     finally:
@@ -331,7 +339,7 @@ def run_evaluation(
     results: list[TrialResult] = []
     if params.workers == 1:
         env = RobotEnv(params.task, get_condition(params.condition), params=params.env)
-        agent = spec.make()
+        agent = spec.make(params.torch_threads)
         try:
             for seed in params.seeds:
                 results.append(run_trial(env, agent, seed, out_dir, params))

@@ -459,6 +459,22 @@ def test_evaluate_flow_registers_one_oracle_evaluation(prefect_harness, data_set
     assert detail["success"] and read_log(Path(detail["mcap"]))["/outcome"]
 
 
+def test_a_trained_agent_plans_on_the_evaluations_torch_threads(monkeypatch, tmp_path):
+    import torch
+
+    from tasks.policy.inference import Policy
+
+    monkeypatch.setattr(Policy, "load", classmethod(lambda cls, path: f"policy of {path}"))
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        agent = AgentSpec(kind="trained", run_dir=str(tmp_path)).make(EvalParams().torch_threads)
+        assert agent.policy == f"policy of {tmp_path}"
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_evaluate_command_rejects_an_unknown_run_in_one_line(data_settings):
     from typer.testing import CliRunner
 
