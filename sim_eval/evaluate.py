@@ -147,8 +147,8 @@ class EvalParams(BaseModel):
     plan_every: int = Field(1, ge=1)
     controller: ControllerParams = Field(default_factory=ControllerParams)
     env: EnvParams = Field(default_factory=EnvParams)
-    # Torch threads per trial process (None: torch's default, one per core). One: two workers
-    # on 2 cores with torch's 2 threads each made a cycle 1.6x slower (benchmarks/bench_eval.py).
+    # Torch threads per trial process (None: torch's default, one per core). One: on 2 cores with
+    # another process busy, torch's 2 threads made a cycle 1.6x slower (benchmarks/bench_eval.py).
     torch_threads: int | None = Field(1, ge=1)
 
     @property
