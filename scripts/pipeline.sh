@@ -4,8 +4,8 @@
 # a Parquet dataset, train a cpu-small policy, evaluate it zero-shot on the simulated robot,
 # and print the registry. Usage: scripts/pipeline.sh [DATA_DIR] (default ./data/pipeline).
 # Sizes (environment): EPISODES (12), TRIALS (5), TRAIN_SET (training overrides; default a
-# 6-minute cpu-small run), PLAN_EVERY (control cycles per plan in simulation; 5 keeps a CPU
-# evaluation to minutes, 1 is the paper's re-plan at every 10 Hz cycle).
+# 6-minute cpu-small run), PLAN_EVERY (control cycles per plan in simulation; default 1, the
+# paper's re-plan at every 10 Hz cycle).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
@@ -22,7 +22,7 @@ export MUJOCO_GL=egl PYOPENGL_PLATFORM=egl PREFECT_SERVER_ANALYTICS_ENABLED=fals
 episodes="${EPISODES:-12}"
 trials="${TRIALS:-5}"
 train_set="${TRAIN_SET:---set time_limit_s=360 --set max_steps=2000}"
-plan_every="${PLAN_EVERY:-5}"
+plan_every="${PLAN_EVERY:-1}"
 humanego=.venv/bin/humanego
 json_field() { .venv/bin/python -c "import json,sys; rows=json.load(sys.stdin); print(rows[-1]['$1'])"; }
 
