@@ -35,12 +35,12 @@ def _cpu_small_agent():
     from tasks.policy.inference import Policy
     from tasks.policy.model import PolicyModel
 
-    threads = EvalParams().torch_threads  # as an evaluation's trial processes run
+    threads = EvalParams().torch_threads
+    if threads:
+        torch.set_num_threads(threads)  # as an evaluation's trial processes run
     run = os.environ.get("HUMANEGO_BENCH_RUN")
     if run:
-        return TrainedAgent.load(Path(run), threads)
-    if threads:
-        torch.set_num_threads(threads)
+        return TrainedAgent.load(Path(run))
     config = resolve_config("cpu-small")
     norm = Normalizer(
         hand_pos_mean=np.zeros((2, 3), np.float32),
