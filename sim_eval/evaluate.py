@@ -17,8 +17,9 @@ import logging
 import math
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Literal, Protocol
@@ -328,6 +329,23 @@ def _run_seeds(
         env.close()
 
 
+@contextmanager
+def _callers_torch_threads(spec: AgentSpec) -> Iterator[None]:
+    """Trials in this process set torch's process-wide thread count (`TrainedAgent.load`); put
+    the caller's back afterwards, so that a training flow later in the same process (under
+    `humanego serve`) does not train on the evaluation's one thread."""
+    if spec.kind != "trained":
+        yield
+        return
+    import torch
+
+    before = torch.get_num_threads()
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def run_evaluation(
     spec: AgentSpec,
     params: EvalParams,
@@ -339,13 +357,14 @@ def run_evaluation(
     results: list[TrialResult] = []
     if params.workers == 1:
         env = RobotEnv(params.task, get_condition(params.condition), params=params.env)
-        agent = spec.make(params.torch_threads)
         try:
-            for seed in params.seeds:
-                results.append(run_trial(env, agent, seed, out_dir, params))
-                log.info("trial %d: %s", seed, results[-1].failure_mode or "success")
-                if on_trial:
-                    on_trial(results[-1])
+            with _callers_torch_threads(spec):
+                agent = spec.make(params.torch_threads)
+                for seed in params.seeds:
+                    results.append(run_trial(env, agent, seed, out_dir, params))
+                    log.info("trial %d: %s", seed, results[-1].failure_mode or "success")
+                    if on_trial:
+                        on_trial(results[-1])
         finally:
             env.close()
     else:

@@ -475,6 +475,32 @@ def test_a_trained_agent_plans_on_the_evaluations_torch_threads(monkeypatch, tmp
         torch.set_num_threads(before)
 
 
+def test_an_in_process_evaluation_gives_the_caller_its_torch_threads_back(monkeypatch, tmp_path):
+    import torch
+
+    import sim_eval.evaluate as evaluate
+    from tasks.policy.inference import Policy
+
+    monkeypatch.setattr(Policy, "load", classmethod(lambda cls, path: "policy"))
+    during = []
+
+    def trial(env, agent, seed, out_dir, params):
+        during.append(torch.get_num_threads())
+        return evaluate.TrialResult(seed, True, None, 1.0, 10, 0, "a.mp4", "a.mcap")
+
+    monkeypatch.setattr(evaluate, "run_trial", trial)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        spec = AgentSpec(kind="trained", run_dir=str(tmp_path))
+        summary = evaluate.run_evaluation(spec, EvalParams(trials=2, workers=1), tmp_path)
+        assert summary.successes == 2
+        assert during == [1, 1]  # the trials ran on EvalParams.torch_threads ...
+        assert torch.get_num_threads() == 2  # ... and the caller has its own back
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_evaluate_command_rejects_an_unknown_run_in_one_line(data_settings):
     from typer.testing import CliRunner
 
