@@ -149,6 +149,16 @@ def test_ref_shift_moves_every_ref_pose_together_and_keeps_the_hand_object_block
     )
 
 
+def test_state_noise_leaves_the_blocks_of_an_absent_hand_zero(data):
+    norm = Normalizer.for_data(data)
+    noisy = AugmentConfig(state_noise_pos=0.01, state_noise_rot=0.05, state_noise_grasp=0.1)
+    batch = make_batch(data, norm, data.frames("train")[:64], np.random.default_rng(0), noisy)
+    assert not batch["ict_mask"][:, 0].any()  # serve_bread: the left hand is absent
+    assert not batch["ict"][..., 10:19].any()  # every block that refers to it
+    plain = make_batch(data, norm, data.frames("train")[:64], None, AugmentConfig())
+    assert not np.allclose(batch["ict"][:, 1, 19:28], plain["ict"][:, 1, 19:28])
+
+
 def test_augmentations_are_fresh_each_epoch_and_repeat_for_the_same_seed(data, norm):
     frames = data.frames("train")
 

@@ -480,6 +480,9 @@ def make_batch(
         for block in (slice(4, 10), slice(13, 19), slice(22, 28)):
             hands[..., block] += rng.standard_normal(hands[..., block].shape) * cfg.state_noise_rot
         hands[..., 28] += rng.standard_normal(hands[..., 28].shape) * cfg.state_noise_grasp
+        # A block that refers to an absent hand stays zero, as the token builder leaves it.
+        hands[..., 10:19] *= ict_mask[:, None, 0, None]
+        hands[..., 19:28] *= ict_mask[:, None, 1, None]
         ict[:, :2] = np.where(ict_mask[:, :2, None], hands, ict[:, :2])
 
     images = np.empty((B, POLICY_IMAGE_HEIGHT, POLICY_IMAGE_WIDTH, 3), np.uint8)
