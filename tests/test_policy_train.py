@@ -60,8 +60,10 @@ def test_checkpoint_is_safetensors_and_json_with_metrics_per_checkpoint(uninterr
     assert state["step"] == 6 and state["dataset_id"].startswith("synthetic-")
     assert state["config"]["model"]["width"] == 32 and "action" in state["stats"]
     assert [m["step"] for m in state["metrics"]] == [2, 4, 6]
+    last = state["metrics"][-1]
     for key in ("position_error_mm", "rotation_error_deg", "grasp_f1"):
-        assert np.isfinite(state["metrics"][-1][key])
+        assert np.isfinite(last[key]) and np.isfinite(last["plan_" + key])
+    assert last["plan_position_error_mm"] != last["position_error_mm"]  # x0 = 0 vs drawn noise
     raw, ema = load_file(folder / "model.safetensors"), load_file(folder / "ema.safetensors")
     assert not torch.equal(raw["action_out.weight"], ema["action_out.weight"])
 

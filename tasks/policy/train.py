@@ -89,10 +89,13 @@ def evaluate_policy(
     cfg: PolicyConfig,
     device: torch.device,
 ) -> dict[str, float]:
-    """Offline metrics at `frames` (no augmentation, fixed noise seed, `euler_steps` steps)."""
+    """Offline metrics at `frames` (no augmentation, `euler_steps` steps): from noise drawn with
+    a fixed seed (the issue's metric), and as `plan_*` from x0 = 0, the plan the robot executes
+    (`tasks.policy.inference.Policy`)."""
     model.eval()
     generator = torch.Generator().manual_seed(EVAL_NOISE_SEED)
-    preds, trues, masks = [], [], []
+    preds: dict[str, list[np.ndarray]] = {"": [], "plan_": []}
+    trues, masks = [], []
     for start in range(0, len(frames), cfg.train.batch_size):
         batch = make_batch(
             data, norm, frames[start : start + cfg.train.batch_size], None, cfg.augment
@@ -101,16 +104,17 @@ def evaluate_policy(
         x0 = torch.randn(inputs["action"].shape, generator=generator).to(device)
         with _autocast(device):
             ctx = model.encode_context(inputs)
-            chunk = sample_chunk(model, ctx, x0, cfg.train.euler_steps)
-        preds.append(norm.denormalise_actions(chunk.float().cpu().numpy(), batch["hand_pos"]))
+            for prefix, noise in (("", x0), ("plan_", torch.zeros_like(x0))):
+                chunk = sample_chunk(model, ctx, noise, cfg.train.euler_steps).float().cpu()
+                preds[prefix].append(norm.denormalise_actions(chunk.numpy(), batch["hand_pos"]))
         trues.append(norm.denormalise_actions(batch["action"], batch["hand_pos"]))
         masks.append(batch["action_mask"])
-    return chunk_metrics(
-        np.concatenate(preds),
-        np.concatenate(trues),
-        np.concatenate(masks),
-        cfg.train.grasp_threshold,
-    )
+    true, mask = np.concatenate(trues), np.concatenate(masks)
+    out: dict[str, float] = {}
+    for prefix, pred in preds.items():
+        metrics = chunk_metrics(np.concatenate(pred), true, mask, cfg.train.grasp_threshold)
+        out |= {prefix + key: value for key, value in metrics.items()}
+    return out
 
 
 @dataclass
