@@ -4,8 +4,8 @@ static camera frame.
 
 Once per episode (`RobotFrontend.start`): detect and segment each task object through the
 perception protocols (`tasks.perception`), and lift it by depth back-projection (the training
-frontend's triangulation replaced): the centroid of the back-projected mask points is the
-position, their principal axes (`PrincipalAxesOrientation`, gravity-aligned) the orientation,
+frontend's triangulation replaced): their principal axes (`PrincipalAxesOrientation`,
+gravity-aligned) are the orientation, the centre of their extent along those axes the position,
 and contour keypoints (`tasks.objects.contour_keypoints`, as the sweep samples them) lifted the
 same way are the keypoints drawn. In simulation the detector and segmenter are
 `OracleSegmentationDetector`, an ORACLE that reads the simulator's segmentation render instead
@@ -122,7 +122,10 @@ def lift_object(
     orientation: OrientationEstimator,
     num_keypoints: int,
 ) -> LiftedObject:
-    """Depth back-projection of one segmented object: centroid + principal axes + keypoints."""
+    """Depth back-projection of one segmented object: principal axes, the centre of the
+    points' extent along them, keypoints. The camera sees the top and the near side only: the
+    points' mean lay 1.1 cm towards the camera across the bread and 0.7 cm high (16 seeds),
+    the centre of their extent 0.3 and 0.4 cm."""
     points_cam = backproject(mask, depth_m, K)
     if len(points_cam) < 3:
         raise StageError(f"robot frontend: {len(points_cam)} depth points on the object mask")
@@ -130,7 +133,9 @@ def lift_object(
     R_world_obj = orientation.estimate(
         points_world, image=image, mask=mask, K=K, T_world_cam=T_world_cam
     )
-    T_cam_obj = invert_T(T_world_cam) @ make_T(R_world_obj, points_world.mean(axis=0))
+    local = points_world @ R_world_obj
+    centre = R_world_obj @ ((local.min(axis=0) + local.max(axis=0)) / 2)
+    T_cam_obj = invert_T(T_world_cam) @ make_T(R_world_obj, centre)
     uv = np.round(contour_keypoints(mask, num_keypoints)).astype(int)
     uv[:, 0] = np.clip(uv[:, 0], 0, mask.shape[1] - 1)
     uv[:, 1] = np.clip(uv[:, 1], 0, mask.shape[0] - 1)
