@@ -38,6 +38,8 @@ from schemas.constants import (
     POLICY_IMAGE_WIDTH,
     POSE9,
     TOKEN_DIM,
+    TOKEN_E_T_LH,
+    TOKEN_E_T_RH,
     TOKEN_TRANSLATION_SCALE_M,
 )
 from schemas.errors import HumanEgoError
@@ -481,8 +483,8 @@ def make_batch(
             hands[..., block] += rng.standard_normal(hands[..., block].shape) * cfg.state_noise_rot
         hands[..., 28] += rng.standard_normal(hands[..., 28].shape) * cfg.state_noise_grasp
         # A block that refers to an absent hand stays zero, as the token builder leaves it.
-        hands[..., 10:19] *= ict_mask[:, None, 0, None]
-        hands[..., 19:28] *= ict_mask[:, None, 1, None]
+        hands[..., TOKEN_E_T_LH] *= ict_mask[:, None, 0, None]
+        hands[..., TOKEN_E_T_RH] *= ict_mask[:, None, 1, None]
         ict[:, :2] = np.where(ict_mask[:, :2, None], hands, ict[:, :2])
 
     images = np.empty((B, POLICY_IMAGE_HEIGHT, POLICY_IMAGE_WIDTH, 3), np.uint8)
