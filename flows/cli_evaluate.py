@@ -6,7 +6,7 @@ import typer
 
 from flows.cli_app import command, print_rows
 from schemas.constants import CHUNK_SIZE
-from sim_eval.controller import GRASP_HORIZON
+from sim_eval.controller import GRASP_HORIZON, LOOK_AHEAD
 from storage.registry import Registry
 from storage.settings import get_settings
 
@@ -31,6 +31,13 @@ def evaluate_command(
         min=1,
         max=CHUNK_SIZE,
         help=f"chunk steps the any-over-horizon grasp rule reads ({CHUNK_SIZE}: the paper's)",
+    ),
+    look_ahead: int = typer.Option(
+        LOOK_AHEAD,
+        "--look-ahead",
+        min=0,
+        max=CHUNK_SIZE - 1,
+        help=f"chunk step the first executed waypoint is read from ({LOOK_AHEAD}: the paper's)",
     ),
     independent_cage: bool = typer.Option(
         False,
@@ -70,6 +77,7 @@ def evaluate_command(
             plan_every=plan_every,
             grasp_horizon=grasp_horizon,
             couple_cage=not independent_cage,
+            look_ahead=look_ahead,
         )
     typer.echo(
         f"evaluation {row['id']}: {row['successes']}/{row['trials']} succeeded "

@@ -49,6 +49,7 @@ from schemas.constants import CHUNK_SIZE
 from schemas.geometry import make_T
 
 GRASP_HORIZON = 11  # chunk steps the grasp rule reads by default (module docstring)
+LOOK_AHEAD = 25  # chunk step of the first executed waypoint (appendix I, "Look-ahead offset")
 
 
 class ControllerParams(BaseModel):
@@ -56,7 +57,7 @@ class ControllerParams(BaseModel):
 
     control_hz: float = Field(10.0, gt=0)
     stride: int = Field(2, ge=1)
-    look_ahead: int = Field(25, ge=0)
+    look_ahead: int = Field(LOOK_AHEAD, ge=0)
     chunk_size: int = Field(CHUNK_SIZE, ge=1)
     grasp_threshold: float = 0.6
     grasp_latch: bool = False
