@@ -6,7 +6,7 @@ import typer
 
 from flows.cli_app import command, print_rows
 from schemas.constants import CHUNK_SIZE
-from sim_eval.controller import GRASP_HORIZON, LOOK_AHEAD
+from sim_eval.controller import GRASP_HORIZON, LOOK_AHEAD, MAX_STEP_RAD
 from storage.registry import Registry
 from storage.settings import get_settings
 
@@ -38,6 +38,12 @@ def evaluate_command(
         min=0,
         max=CHUNK_SIZE - 1,
         help=f"chunk step the first executed waypoint is read from ({LOOK_AHEAD}: the paper's)",
+    ),
+    max_step_rad: float = typer.Option(
+        MAX_STEP_RAD,
+        "--max-step-rad",
+        min=1e-6,
+        help="safety cage: most rotation per cycle, radians (the paper's: 0.02)",
     ),
     independent_cage: bool = typer.Option(
         False,
@@ -78,6 +84,7 @@ def evaluate_command(
             grasp_horizon=grasp_horizon,
             couple_cage=not independent_cage,
             look_ahead=look_ahead,
+            max_step_rad=max_step_rad,
         )
     typer.echo(
         f"evaluation {row['id']}: {row['successes']}/{row['trials']} succeeded "

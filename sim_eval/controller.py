@@ -14,7 +14,15 @@ constants apply here, precisely:
   between consecutive chunks. Positions blend linearly, rotations by SLERP.
 - **EMA 0.5 on positions, SLERP 0.5 on rotations** between the previous target and the executed
   waypoint.
-- **Safety cage**: each cycle's target moves at most 0.08 m and 0.02 rad from the previous one.
+- **Safety cage**: each cycle's target moves at most 0.08 m and `max_step_rad` from the previous
+  one. The paper gives 0.08 m and 0.02 rad and observed no clamp in normal rollouts; here 0.02
+  rad (11.5 degrees/s at 10 Hz, where the demonstrated hands turn the jaw up to 40 degrees in a
+  1.6 s descent) clamped in 92% of the cycles before the first close, and through the coupled
+  cut below it slowed the position too: the arm lagged the plan, and the grasp rule, which
+  reads the plan's timing, closed above the bread. Our default is 0.15 rad, a guard against
+  outliers as the paper describes it: the same 2000-step policy on seeds 0-39 (a plan every
+  second cycle) clamped in 7% of those cycles and served the bread in 19 of 40 trials, against
+  14 of 40 at 0.02 (20 at 0.06, clamping in 37%).
   The paper gives the two limits, not how a step that exceeds one is cut. By default
   (`couple_cage`) the whole step shrinks by the same fraction, so the target stays on the path
   from the previous target to the wanted pose; cut independently, a position step the cage
@@ -50,6 +58,7 @@ from schemas.geometry import make_T
 
 GRASP_HORIZON = 11  # chunk steps the grasp rule reads by default (module docstring)
 LOOK_AHEAD = 25  # chunk step of the first executed waypoint (appendix I, "Look-ahead offset")
+MAX_STEP_RAD = 0.15  # safety cage: most rotation per cycle (module docstring; paper: 0.02)
 
 
 class ControllerParams(BaseModel):
@@ -66,7 +75,7 @@ class ControllerParams(BaseModel):
     ema_alpha: float = Field(0.5, gt=0, le=1)
     overlap_smoothing: float = Field(12.0, gt=0)
     max_step_m: float = Field(0.08, gt=0)
-    max_step_rad: float = Field(0.02, gt=0)
+    max_step_rad: float = Field(MAX_STEP_RAD, gt=0)
     couple_cage: bool = True  # one shrink factor for position and rotation (docstring)
 
 

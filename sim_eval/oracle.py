@@ -32,7 +32,7 @@ from sim_eval.scenes import PLATE_THICKNESS
 
 class OracleParams(BaseModel):
     speed_mps: float = Field(0.2, gt=0)
-    turn_radps: float = Field(0.2, gt=0)  # the safety cage: 0.02 rad per 10 Hz cycle
+    turn_radps: float = Field(0.2, gt=0)  # 0.02 rad per 10 Hz cycle, the paper's cage
     fps: float = POLICY_FPS  # chunk step rate, as the dataset's
     chunk_size: int = CHUNK_SIZE
     grasp_height_m: float = 0.0205  # EE point above the table: fingertips 7 mm clear of it

@@ -11,7 +11,7 @@ import pytest
 
 from schemas.geometry import rotation_angle
 from schemas.task_specs import SERVE_BREAD
-from sim_eval.controller import ChunkController, ControllerParams, waypoint_indices
+from sim_eval.controller import MAX_STEP_RAD, ChunkController, ControllerParams, waypoint_indices
 from sim_eval.env import RobotEnv
 from sim_eval.evaluate import AgentSpec, EvalParams, run_evaluation, wilson_interval
 from sim_eval.frontend import OracleSegmentationDetector, RobotFrontend
@@ -181,18 +181,18 @@ def test_safety_cage_limits_position_and_rotation_steps_independently():
     ctl.reset(np.broadcast_to(np.eye(4), (2, 4, 4)).copy())
     out = ctl.update(_turning_chunk(2.0))
     assert np.linalg.norm(out.T_ref_ee[1, :3, 3]) == pytest.approx(0.08)
-    assert rotation_angle(out.T_ref_ee[1, :3, :3], np.eye(3)) == pytest.approx(0.02)
+    assert rotation_angle(out.T_ref_ee[1, :3, :3], np.eye(3)) == pytest.approx(MAX_STEP_RAD)
     assert out.caged[1]
 
 
 def test_coupled_cage_shrinks_position_and_rotation_by_the_same_fraction():
     ctl = ChunkController()
     ctl.reset(np.broadcast_to(np.eye(4), (2, 4, 4)).copy())
-    # EMA 0.5: the wanted step is 5 cm and 45 degrees; the rotation limit cuts it to 0.02 rad,
-    # and the position moves the same fraction of its 5 cm, not the whole 5 cm.
+    # EMA 0.5: the wanted step is 5 cm and 45 degrees; the rotation limit cuts it to
+    # MAX_STEP_RAD, and the position moves the same fraction of its 5 cm, not the whole 5 cm.
     out = ctl.update(_turning_chunk(0.1))
-    fraction = 0.02 / (np.pi / 4)
-    assert rotation_angle(out.T_ref_ee[1, :3, :3], np.eye(3)) == pytest.approx(0.02)
+    fraction = MAX_STEP_RAD / (np.pi / 4)
+    assert rotation_angle(out.T_ref_ee[1, :3, :3], np.eye(3)) == pytest.approx(MAX_STEP_RAD)
     assert np.linalg.norm(out.T_ref_ee[1, :3, 3]) == pytest.approx(0.05 * fraction)
     assert out.caged[1]
 
