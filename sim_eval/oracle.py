@@ -9,7 +9,8 @@ cannot tell them apart; it does not import the policy package (torch) to build t
 Serve Bread script (world frame, then REF): above the bread -> down around it -> close ->
 lift -> above the plate -> lower -> open -> retreat. Each chunk runs from the arm's current
 forward-kinematics pose towards the phase's goal at a fixed speed, rotating no faster than the
-safety cage allows (position and rotation arrive together); a phase ends when the arm is
+paper's safety cage allows, 0.02 rad per cycle (position and rotation arrive together; ours
+allows more); a phase ends when the arm is
 there (or after its time limit). The grasp channel is constant per phase, so the
 any-over-horizon rule closes the gripper only once the arm has arrived. Grasp and placement
 pitch the fingers (and move the release point towards the arm, within the plate) only when a
