@@ -6,7 +6,7 @@ import typer
 
 from flows.cli_app import command, print_rows
 from schemas.constants import CHUNK_SIZE
-from sim_eval.controller import GRASP_HORIZON, LOOK_AHEAD, MAX_STEP_RAD
+from sim_eval.controller import GRASP_HORIZON, LOOK_AHEAD, MAX_STEP_RAD, ControllerParams
 from storage.registry import Registry
 from storage.settings import get_settings
 
@@ -81,10 +81,12 @@ def evaluate_command(
             first_seed=first_seed,
             workers=workers,
             plan_every=plan_every,
-            grasp_horizon=grasp_horizon,
-            couple_cage=not independent_cage,
-            look_ahead=look_ahead,
-            max_step_rad=max_step_rad,
+            controller=ControllerParams(
+                grasp_horizon=grasp_horizon,
+                couple_cage=not independent_cage,
+                look_ahead=look_ahead,
+                max_step_rad=max_step_rad,
+            ),
         )
     typer.echo(
         f"evaluation {row['id']}: {row['successes']}/{row['trials']} succeeded "

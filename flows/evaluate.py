@@ -9,7 +9,7 @@ from __future__ import annotations
 from prefect import flow, get_run_logger, task
 from tqdm import tqdm
 
-from sim_eval.controller import GRASP_HORIZON, LOOK_AHEAD, MAX_STEP_RAD, ControllerParams
+from sim_eval.controller import ControllerParams
 from sim_eval.evaluate import AgentSpec, EvalParams, EvaluationSummary, run_evaluation
 from storage.evaluations import new_evaluation_id, save_evaluation
 from storage.registry import Registry
@@ -80,13 +80,10 @@ def evaluate(
     first_seed: int = 0,
     workers: int = 1,
     plan_every: int = 1,
-    grasp_horizon: int = GRASP_HORIZON,
-    couple_cage: bool = True,
-    look_ahead: int = LOOK_AHEAD,
-    max_step_rad: float = MAX_STEP_RAD,
+    controller: ControllerParams | None = None,
 ) -> dict:
     """Evaluate a run's policy (or the oracle: policy="oracle") zero-shot on the simulated
-    robot; returns the registry row."""
+    robot, through `controller` (default: `ControllerParams()`); returns the registry row."""
     settings = get_settings()
     if policy == "oracle":
         spec = AgentSpec(kind="oracle")
@@ -102,12 +99,7 @@ def evaluate(
         first_seed=first_seed,
         workers=workers,
         plan_every=plan_every,
-        controller=ControllerParams(
-            grasp_horizon=grasp_horizon,
-            couple_cage=couple_cage,
-            look_ahead=look_ahead,
-            max_step_rad=max_step_rad,
-        ),
+        controller=controller or ControllerParams(),
     )
     evaluation_id = new_evaluation_id()
     out_dir = str(settings.path("evals") / evaluation_id)

@@ -10,11 +10,10 @@ Serve Bread script (world frame, then REF): above the bread -> down around it ->
 lift -> above the plate -> lower -> open -> retreat. Each chunk runs from the arm's current
 forward-kinematics pose towards the phase's goal at a fixed speed, rotating no faster than the
 paper's safety cage allows, 0.02 rad per cycle (position and rotation arrive together; ours
-allows more); a phase ends when the arm is
-there (or after its time limit). The grasp channel is constant per phase, so the
-any-over-horizon rule closes the gripper only once the arm has arrived. Grasp and placement
-pitch the fingers (and move the release point towards the arm, within the plate) only when a
-vertical gripper cannot reach.
+allows more); a phase ends when the arm is there (or after its time limit). The grasp channel
+is constant per phase, so the any-over-horizon rule closes the gripper only once the arm has
+arrived. Grasp and placement pitch the fingers (and move the release point towards the arm,
+within the plate) only when a vertical gripper cannot reach.
 """
 
 from __future__ import annotations

@@ -310,8 +310,8 @@ def test_frontend_lifts_objects_by_depth_and_builds_tokens_and_image(env_obs):
     for lifted, name in zip(objects, ["croissant", "plate"], strict=True):
         true_cam = (T_cam_world @ truth[name])[:3, 3]
         # Within the visible-surface bias (the bottom is not seen): in this seed's first
-        # observation the arm's start pose hides part of the bread, which moved the centroid of
-        # what is left 3.3 cm; the scene capture has the arms at home.
+        # observation the arm's start pose hides part of the bread, which moved the lifted
+        # position of what is left 3.3 cm; the scene capture has the arms at home.
         assert np.linalg.norm(lifted.T_cam_obj[:3, 3] - true_cam) < 0.01
         assert len(lifted.keypoints_obj) >= 16
     bread = SEG_FIRST_OBJECT + [o.name for o in SERVE_BREAD.objects].index("croissant")
