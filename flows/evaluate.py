@@ -62,6 +62,7 @@ def register_evaluation_task(
         ci_low=summary.ci[0],
         ci_high=summary.ci[1],
         failures=summary.failures,
+        settings=params.model_dump(mode="json", include={"plan_every", "controller", "env"}),
         out_dir=out_dir,
     )
     save_evaluation(registry, row)

@@ -55,6 +55,28 @@ def test_reopening_a_migrated_database_keeps_its_rows(tmp_path: Path) -> None:
     assert again.recording_ids() == {"a" * 64}
 
 
+def test_evaluations_from_before_migration_0006_read_back_without_settings(
+    tmp_path: Path,
+) -> None:
+    from alembic import command
+
+    from storage.evaluations import evaluations
+
+    url = f"sqlite:///{tmp_path / 'r.db'}"
+    command.upgrade(alembic_config(url), "0005_best_runs")
+    with create_engine(url).begin() as connection:
+        connection.execute(
+            text(
+                "INSERT INTO evaluations VALUES ('eval-old', 'oracle', 'oracle', 'serve_bread', "
+                "'nominal', '[0]', '[]', 1, 1, 1.0, 0.2, 1.0, '{}', '/x', '2026-12-01 00:00:00')"
+            )
+        )
+    registry = Registry(url)
+    (row,) = evaluations(registry)
+    registry.close()
+    assert (row.id, row.successes, row.settings) == ("eval-old", 1, None)
+
+
 def test_saved_recording_reads_back_with_utc_time(registry: Registry) -> None:
     registry.save_recording(_recording())
     row = registry.recording("a" * 64)

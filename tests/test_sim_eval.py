@@ -450,13 +450,18 @@ def test_evaluate_flow_registers_one_oracle_evaluation(prefect_harness, data_set
     from storage.evaluations import evaluations
     from storage.registry import Registry
 
-    row = evaluate(policy="oracle", trials=1, first_seed=1)
+    controller = ControllerParams(max_step_rad=0.1)
+    row = evaluate(policy="oracle", trials=1, first_seed=1, plan_every=2, controller=controller)
     assert row["trials"] == 1 and row["successes"] == 1 and row["run_id"] == "oracle"
     registry = Registry.from_settings(data_settings)
     (stored,) = evaluations(registry)
     registry.close()
     detail = stored.as_row()["trials_detail"][0]
     assert detail["success"] and read_log(Path(detail["mcap"]))["/outcome"]
+    # The row says what the trials ran with, so runs with other controllers stay apart.
+    assert stored.settings["plan_every"] == 2
+    assert stored.settings["controller"] == controller.model_dump(mode="json")
+    assert stored.settings["env"]["control_hz"] == 10.0
 
 
 def test_a_trained_agent_plans_on_the_evaluations_torch_threads(monkeypatch, tmp_path):

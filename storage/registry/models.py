@@ -165,6 +165,9 @@ class Evaluation(Base):
     ci_low: Mapped[float]  # 95% Wilson interval
     ci_high: Mapped[float]
     failures: Mapped[dict[str, int]] = mapped_column(JSON)  # failure mode -> count
+    # What the trials ran with: plan_every, the controller and the environment parameters
+    # (sim_eval.evaluate.EvalParams); None for rows written before migration 0006.
+    settings: Mapped[dict | None] = mapped_column(JSON)
     out_dir: Mapped[str] = mapped_column(Text)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utc_now)
 
@@ -184,6 +187,7 @@ class Evaluation(Base):
             "policy": self.policy,
             "seeds": list(self.seeds),
             "trials_detail": list(self.trials_detail),
+            "settings": self.settings,
             "out_dir": self.out_dir,
             "created_at": self.created_at.isoformat(),
         }
