@@ -64,13 +64,15 @@ def test_evaluations_from_before_migration_0006_read_back_without_settings(
 
     url = f"sqlite:///{tmp_path / 'r.db'}"
     command.upgrade(alembic_config(url), "0005_best_runs")
-    with create_engine(url).begin() as connection:
+    engine = create_engine(url)
+    with engine.begin() as connection:
         connection.execute(
             text(
                 "INSERT INTO evaluations VALUES ('eval-old', 'oracle', 'oracle', 'serve_bread', "
                 "'nominal', '[0]', '[]', 1, 1, 1.0, 0.2, 1.0, '{}', '/x', '2026-12-01 00:00:00')"
             )
         )
+    engine.dispose()
     registry = Registry(url)
     (row,) = evaluations(registry)
     registry.close()
