@@ -7,9 +7,10 @@ masks at episode ends. Workers (torch DataLoader, fork) decode and augment whole
 OpenCV on uint8 images. A batch's randomness comes from (run seed, epoch, batch index) only,
 so every epoch sees fresh augmentations and a resumed run sees the same batches.
 
-Normalisation: action positions are offsets from the current hand position (the hand token's
-REF translation, as the policy sees it), standardised by the offsets' mean/std over the training
-frames; with `relative=False`, absolute REF positions by the dataset's mean/std (stats.json).
+Normalisation: action positions are absolute REF positions standardised by the dataset's
+mean/std (stats.json), the policy's default; or, with `relative=True`, offsets from the current
+hand position (the hand token's REF translation, as the policy sees it), standardised by the
+offsets' mean/std over the training frames.
 The anchor position by its stats.json mean/std. 6D rotations, grasp, ICT tokens (translations
 already divided by 0.5 m) and 2D keypoints (already in [0, 1]) are kept as they are.
 """
@@ -65,8 +66,9 @@ def hand_positions(ict: np.ndarray) -> np.ndarray:
 class Normalizer:
     """Position normalisation of actions (per hand) and of the anchor object's pose.
 
-    Relative (the default, our choice; the paper states camera-frame targets without their
-    parameterisation): a chunk's positions are offsets from the current hand position, so the
+    Relative (this class's default; the policy's is absolute, `ModelConfig.relative_positions`
+    says why; the paper states camera-frame targets without their parameterisation): a chunk's
+    positions are offsets from the current hand position, so the
     network need not copy the hand's absolute position through attention, and an error in the
     first steps of a chunk no longer scales with how far the hand is from the dataset mean.
     The offsets are standardised per chunk step: one spread for all 50 steps (the far steps'
