@@ -30,7 +30,7 @@ def data(small_dataset):
 
 @pytest.fixture(scope="module")
 def norm(data):
-    return Normalizer.for_data(data)
+    return Normalizer.for_data(data, relative=True)
 
 
 def test_chunks_are_the_next_k_frames_and_masked_past_the_episode_end(data, norm):
@@ -75,7 +75,11 @@ def test_relative_and_absolute_normalisers_decode_to_the_same_ref_positions(data
     # Relative offsets are standardised per chunk step over the training frames: about unit
     # spread at the last step, where the hand has moved centimetres; exactly zero at step 0.
     rel = make_batch(
-        data, Normalizer.for_data(data), data.frames("train")[::7], None, AugmentConfig()
+        data,
+        Normalizer.for_data(data, relative=True),
+        data.frames("train")[::7],
+        None,
+        AugmentConfig(),
     )
     whole = rel["action_mask"][..., POS_DIMS[3:]].all((-1, -2))  # chunks inside the episode
     right = rel["action"][whole][..., POS_DIMS[3:]]  # (B, K, 3)
@@ -150,7 +154,7 @@ def test_ref_shift_moves_every_ref_pose_together_and_keeps_the_hand_object_block
 
 
 def test_state_noise_leaves_the_blocks_of_an_absent_hand_zero(data):
-    norm = Normalizer.for_data(data)
+    norm = Normalizer.for_data(data, relative=True)
     noisy = AugmentConfig(state_noise_pos=0.01, state_noise_rot=0.05, state_noise_grasp=0.1)
     batch = make_batch(data, norm, data.frames("train")[:64], np.random.default_rng(0), noisy)
     assert not batch["ict_mask"][:, 0].any()  # serve_bread: the left hand is absent

@@ -66,7 +66,7 @@ def hand_positions(ict: np.ndarray) -> np.ndarray:
 class Normalizer:
     """Position normalisation of actions (per hand) and of the anchor object's pose.
 
-    Relative (this class's default; the policy's is absolute, `ModelConfig.relative_positions`
+    Relative (`relative=True`; the policy's default is absolute, `ModelConfig.relative_positions`
     says why; the paper states camera-frame targets without their parameterisation): a chunk's
     positions are offsets from the current hand position, so the
     network need not copy the hand's absolute position through attention, and an error in the
@@ -81,10 +81,10 @@ class Normalizer:
     hand_pos_std: np.ndarray
     anchor_pos_mean: np.ndarray  # (3,)
     anchor_pos_std: np.ndarray  # (3,)
-    relative: bool = True
+    relative: bool  # no default: the one place for it is ModelConfig.relative_positions
 
     @classmethod
-    def for_data(cls, data: PolicyData, relative: bool = True) -> Normalizer:
+    def for_data(cls, data: PolicyData, relative: bool) -> Normalizer:
         """Anchor statistics from stats.json; hand statistics from stats.json (absolute) or
         from the K-step offsets of the training frames (relative)."""
         stats, file = data.stats, f"dataset {data.dataset_id}: stats.json"
