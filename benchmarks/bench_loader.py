@@ -18,11 +18,11 @@ def loader_samples_per_s(
 ) -> tuple[float, float]:
     """Samples per wall second and per CPU second of this process (the whole cost when
     `workers` is 0), over `batches` batches after one warm-up batch."""
-    from tasks.policy.config import AugmentConfig, ModelConfig
+    from tasks.policy.config import AugmentConfig, resolve_config
     from tasks.policy.data import EpochBatches, Normalizer, load_policy_data, make_loader
 
     data = load_policy_data(dataset)
-    norm = Normalizer.for_data(data, ModelConfig().relative_positions)
+    norm = Normalizer.for_data(data, resolve_config("cpu-small").model.relative_positions)
     cfg = AugmentConfig(enabled=augment)
     frames = data.frames("train")
     count, start, cpu_start = 0, None, None

@@ -73,7 +73,7 @@ def train_samples_per_s(batch: dict[str, torch.Tensor], steps: int = 10) -> floa
 
 def main() -> None:
     from benchmarks.bench_loader import loader_samples_per_s
-    from tasks.policy.config import AugmentConfig, ModelConfig
+    from tasks.policy.config import AugmentConfig, resolve_config
     from tasks.policy.data import Normalizer, load_policy_data, make_batch
     from tests.fixtures.datasets import write_synthetic_dataset
 
@@ -81,7 +81,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         dataset = write_synthetic_dataset(Path(tmp), episodes=4, length=120, val_episodes=1)
         data = load_policy_data(dataset)
-        norm = Normalizer.for_data(data, ModelConfig().relative_positions)
+        norm = Normalizer.for_data(data, resolve_config("cpu-small").model.relative_positions)
         frames = data.frames("train")[:32]
         raw = make_batch(data, norm, frames, np.random.default_rng(0), AugmentConfig())
         batch = {k: torch.from_numpy(v) for k, v in raw.items()}

@@ -68,9 +68,9 @@ class Normalizer:
 
     Relative (`relative=True`; the policy's default is absolute, `ModelConfig.relative_positions`
     says why; the paper states camera-frame targets without their parameterisation): a chunk's
-    positions are offsets from the current hand position, so the
-    network need not copy the hand's absolute position through attention, and an error in the
-    first steps of a chunk no longer scales with how far the hand is from the dataset mean.
+    positions are offsets from the current hand position, so the network need not copy the
+    hand's absolute position through attention, and an error in the first steps of a chunk no
+    longer scales with how far the hand is from the dataset mean.
     The offsets are standardised per chunk step: one spread for all 50 steps (the far steps'
     several centimetres) left 12.7 mm of sampling error at step 0, where the true offset is
     zero. Decoded targets are still absolute REF positions.
