@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import get_args
+
 import typer
 
 from flows.cli_app import command, print_rows
@@ -50,6 +52,11 @@ def evaluate_command(
         "--independent-cage",
         help="cut position and rotation steps separately in the safety cage (default: together)",
     ),
+    object_position: str = typer.Option(
+        "extent_centre",
+        "--object-position",
+        help="lifted objects' position: extent_centre | keypoint_centroid (the training estimator)",
+    ),
 ) -> None:
     """Evaluate a trained policy (or the scripted oracle) on the simulated WidowX AI rig."""
     import os
@@ -58,9 +65,13 @@ def evaluate_command(
     from flows.evaluate import evaluate
     from flows.prefect_local import local_prefect
     from sim_eval.evaluate import get_condition
+    from sim_eval.frontend import FrontendParams, ObjectPosition
 
     if policy not in ("trained", "oracle"):
         raise typer.BadParameter("expected trained or oracle", param_hint="--policy")
+    if object_position not in get_args(ObjectPosition):
+        expected = " or ".join(get_args(ObjectPosition))
+        raise typer.BadParameter(f"expected {expected}", param_hint="--object-position")
     get_condition(condition)
     settings = get_settings()
     if policy == "trained":  # a bad run id fails here, before Prefect starts
@@ -87,6 +98,7 @@ def evaluate_command(
                 look_ahead=look_ahead,
                 max_step_rad=max_step_rad,
             ),
+            frontend=FrontendParams(object_position=object_position),
         )
     typer.echo(
         f"evaluation {row['id']}: {row['successes']}/{row['trials']} succeeded "

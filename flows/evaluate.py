@@ -11,6 +11,7 @@ from tqdm import tqdm
 
 from sim_eval.controller import ControllerParams
 from sim_eval.evaluate import AgentSpec, EvalParams, EvaluationSummary, run_evaluation
+from sim_eval.frontend import FrontendParams
 from storage.evaluations import new_evaluation_id, save_evaluation
 from storage.registry import Registry
 from storage.registry.models import Evaluation
@@ -62,7 +63,15 @@ def register_evaluation_task(
         ci_low=summary.ci[0],
         ci_high=summary.ci[1],
         failures=summary.failures,
-        settings=params.model_dump(mode="json", include={"plan_every", "controller", "env"}),
+        settings=params.model_dump(
+            mode="json",
+            include={
+                "plan_every": True,
+                "controller": True,
+                "env": True,
+                "frontend": {"object_position": True},
+            },
+        ),
         out_dir=out_dir,
     )
     save_evaluation(registry, row)
@@ -82,9 +91,11 @@ def evaluate(
     workers: int = 1,
     plan_every: int = 1,
     controller: ControllerParams | None = None,
+    frontend: FrontendParams | None = None,
 ) -> dict:
     """Evaluate a run's policy (or the oracle: policy="oracle") zero-shot on the simulated
-    robot, through `controller` (default: `ControllerParams()`); returns the registry row."""
+    robot, through `controller` and `frontend` (default: their defaults); returns the registry
+    row."""
     settings = get_settings()
     if policy == "oracle":
         spec = AgentSpec(kind="oracle")
@@ -101,6 +112,7 @@ def evaluate(
         workers=workers,
         plan_every=plan_every,
         controller=controller or ControllerParams(),
+        frontend=frontend or FrontendParams(),
     )
     evaluation_id = new_evaluation_id()
     out_dir = str(settings.path("evals") / evaluation_id)

@@ -31,7 +31,12 @@ from schemas.errors import HumanEgoError
 from schemas.geometry import rot6d_from_matrix
 from sim_eval.controller import Chunk, ChunkController, ControllerParams
 from sim_eval.env import EnvParams, RobotCommand, RobotEnv, RobotObservation
-from sim_eval.frontend import FrontendOutput, OracleSegmentationDetector, RobotFrontend
+from sim_eval.frontend import (
+    FrontendOutput,
+    FrontendParams,
+    OracleSegmentationDetector,
+    RobotFrontend,
+)
 from sim_eval.mcap_log import RolloutLog
 from sim_eval.oracle import ServeBreadOracle
 from sim_eval.robot import SEG_ARM, SEG_FIRST_OBJECT
@@ -148,6 +153,7 @@ class EvalParams(BaseModel):
     plan_every: int = Field(1, ge=1)
     controller: ControllerParams = Field(default_factory=ControllerParams)
     env: EnvParams = Field(default_factory=EnvParams)
+    frontend: FrontendParams = Field(default_factory=FrontendParams)
     # Torch threads per trial process (None: torch's default, one per core). One: on 2 cores with
     # another process busy, torch's 2 threads made a cycle 1.6x slower (benchmarks/bench_eval.py).
     torch_threads: int | None = Field(1, ge=1)
@@ -230,12 +236,12 @@ def _executed_action(chunk: Chunk, controller: ChunkController) -> np.ndarray:
     )
 
 
-def start_frontend(env: RobotEnv) -> RobotFrontend:
+def start_frontend(env: RobotEnv, params: FrontendParams | None = None) -> RobotFrontend:
     """The robot frontend of an episode just reset, its objects found by the ORACLE
     segmentation detector (simulation only) in the reset's scene capture, where the arms are
     at home and hide no object (`RobotEnv.reset`)."""
     robot, obs = env.robot, env.scene_observation
-    frontend = RobotFrontend(env.task_spec, robot.K, robot.T_world_cam)
+    frontend = RobotFrontend(env.task_spec, robot.K, robot.T_world_cam, params)
     prompts = {o.prompt: SEG_FIRST_OBJECT + i for i, o in enumerate(env.task_spec.objects)}
     oracle = OracleSegmentationDetector(obs.segmentation, prompts)
     arm_mask = frontend.arm_mask(obs.segmentation, ARM_LABELS)
@@ -263,7 +269,7 @@ def run_trial(
     frontend = None
     if agent.needs_frontend:
         start = time.perf_counter()
-        frontend = start_frontend(env)
+        frontend = start_frontend(env, params.frontend)
         times["frontend_s"] += time.perf_counter() - start
     out_dir.mkdir(parents=True, exist_ok=True)
     mp4, mcap = out_dir / f"trial-{seed:04d}.mp4", out_dir / f"trial-{seed:04d}.mcap"

@@ -5,9 +5,10 @@ static camera frame.
 Once per episode (`RobotFrontend.start`): detect and segment each task object through the
 perception protocols (`tasks.perception`), and lift it by depth back-projection (the training
 frontend's triangulation replaced): their principal axes (`PrincipalAxesOrientation`,
-gravity-aligned) are the orientation, the centre of their extent along those axes the position,
-and contour keypoints (`tasks.objects.contour_keypoints`, as the sweep samples them) lifted the
-same way are the keypoints drawn. In simulation the detector and segmenter are
+gravity-aligned) are the orientation, the centre of their extent along those axes the position
+(or the keypoints' centroid: `FrontendParams.object_position`), and contour keypoints
+(`tasks.objects.contour_keypoints`, as the sweep samples them) lifted the same way are the
+keypoints drawn. In simulation the detector and segmenter are
 `OracleSegmentationDetector`, an ORACLE that reads the simulator's segmentation render instead
 of looking at pixels; a neural backend (Grounding DINO + SAM2) fits the same protocols.
 
@@ -22,6 +23,7 @@ latching rule, with the end effector in place of the hand).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -76,8 +78,21 @@ class OracleSegmentationDetector:
         return inside & (self.labels == objects[int(np.argmax(counts))])  # the box's object
 
 
+ObjectPosition = Literal["keypoint_centroid", "extent_centre"]
+
+
 class FrontendParams(BaseModel):
     num_keypoints: int = Field(32, ge=4)  # as the objects stage samples contours
+    # Where a lifted object's position is. `extent_centre`, the default: the centre of all
+    # visible points' extent along the principal axes, nearest the truth. `keypoint_centroid`:
+    # the centroid of the contour keypoints lifted by depth, the training frontend's estimator
+    # (eq. p_obj, appendix E.1) with triangulation replaced by depth back-projection, as
+    # section 3.5 reads. On the croissant the human pipeline's estimate lay 0.6 cm towards the
+    # camera across the bread and 0.5 cm low (45 synthetic recordings); on the robot (16
+    # seeds) the keypoint centroid lay 0.9 cm towards it and 0.1 cm high, the extent centre
+    # 0.3 cm and 0.4 cm. Neither matches better on both axes, and one 2000-step policy served
+    # 27 of 40 trials with the keypoint centroid, 29 of 40 with the extent centre.
+    object_position: ObjectPosition = "extent_centre"
     arm_dilation_px: int = Field(2, ge=0)
     # The training images' look (tasks/visual.py): the same renderer and inpainting settings.
     visual: VisualParams = Field(default_factory=VisualParams)
@@ -121,11 +136,13 @@ def lift_object(
     T_world_cam: np.ndarray,
     orientation: OrientationEstimator,
     num_keypoints: int,
+    position: ObjectPosition = "extent_centre",
 ) -> LiftedObject:
-    """Depth back-projection of one segmented object: principal axes, the centre of the
-    points' extent along them, keypoints. The camera sees the top and the near side only: the
-    points' mean lay 1.1 cm towards the camera across the bread and 0.7 cm high (16 seeds),
-    the centre of their extent 0.3 and 0.4 cm."""
+    """Depth back-projection of one segmented object: principal axes, a position
+    (`FrontendParams.object_position`), keypoints. The camera sees the top and the near side
+    only: on the croissant (16 seeds) all points' mean lay 1.1 cm towards the camera across
+    the bread and 0.7 cm high, the contour keypoints' centroid 0.9 and 0.1 cm, the centre of
+    all points' extent 0.3 and 0.4 cm."""
     points_cam = backproject(mask, depth_m, K)
     if len(points_cam) < 3:
         raise StageError(f"robot frontend: {len(points_cam)} depth points on the object mask")
@@ -133,15 +150,18 @@ def lift_object(
     R_world_obj = orientation.estimate(
         points_world, image=image, mask=mask, K=K, T_world_cam=T_world_cam
     )
-    local = points_world @ R_world_obj
-    centre = R_world_obj @ ((local.min(axis=0) + local.max(axis=0)) / 2)
-    T_cam_obj = invert_T(T_world_cam) @ make_T(R_world_obj, centre)
     uv = np.round(contour_keypoints(mask, num_keypoints)).astype(int)
     uv[:, 0] = np.clip(uv[:, 0], 0, mask.shape[1] - 1)
     uv[:, 1] = np.clip(uv[:, 1], 0, mask.shape[0] - 1)
     keypoint_mask = np.zeros_like(mask)
     keypoint_mask[uv[:, 1], uv[:, 0]] = True
     keypoints_cam = backproject(keypoint_mask & mask, depth_m, K)
+    if position == "keypoint_centroid" and len(keypoints_cam):
+        centre = transform_points(T_world_cam, keypoints_cam).mean(axis=0)
+    else:
+        local = points_world @ R_world_obj
+        centre = R_world_obj @ ((local.min(axis=0) + local.max(axis=0)) / 2)
+    T_cam_obj = invert_T(T_world_cam) @ make_T(R_world_obj, centre)
     keypoints_obj = transform_points(invert_T(T_cam_obj), keypoints_cam)
     return LiftedObject(T_cam_obj, keypoints_obj, mask)
 
@@ -182,7 +202,7 @@ class RobotFrontend:
             mask = segmenter.segment(rgb, detections[0].box_xyxy)
             lifted = lift_object(
                 rgb, mask, depth_m, self.K, self.T_world_cam, self.orientation,
-                self.params.num_keypoints,
+                self.params.num_keypoints, self.params.object_position,
             )  # fmt: skip
             self.objects.append(lifted)
         T_ref_objects = np.stack([o.T_cam_obj for o in self.objects])

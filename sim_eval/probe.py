@@ -64,7 +64,7 @@ def probe_policy(
         arm = HANDS.index(env.task_spec.arms[0])
         controller = ChunkController(params.controller)
         controller.reset(obs.T_cam_ee)
-        frontend = start_frontend(env)
+        frontend = start_frontend(env, params.frontend)
         agent = TrainedAgent(policy)
         rows: list[ProbeRow] = []
         cycle, done, info = 0, False, {}

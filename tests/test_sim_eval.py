@@ -14,7 +14,7 @@ from schemas.task_specs import SERVE_BREAD
 from sim_eval.controller import MAX_STEP_RAD, ChunkController, ControllerParams, waypoint_indices
 from sim_eval.env import RobotEnv
 from sim_eval.evaluate import AgentSpec, EvalParams, run_evaluation, wilson_interval
-from sim_eval.frontend import OracleSegmentationDetector, RobotFrontend
+from sim_eval.frontend import FrontendParams, OracleSegmentationDetector, RobotFrontend
 from sim_eval.ik import ArmIK, IKParams, ee_pose_world
 from sim_eval.mcap_log import RolloutLog, read_log
 from sim_eval.oracle import ScriptedChunk
@@ -295,25 +295,39 @@ def test_bread_still_carried_at_the_limit_is_a_timeout():
 # --- frontend ---------------------------------------------------------------------------------
 
 
-def test_frontend_lifts_objects_by_depth_and_builds_tokens_and_image(env_obs):
-    env, obs = env_obs
+def _start_frontend(env: RobotEnv, params: FrontendParams | None = None):
     robot, scene = env.robot, env.scene_observation
-    frontend = RobotFrontend(SERVE_BREAD, robot.K, robot.T_world_cam)
+    frontend = RobotFrontend(SERVE_BREAD, robot.K, robot.T_world_cam, params)
     prompts = {o.prompt: SEG_FIRST_OBJECT + i for i, o in enumerate(SERVE_BREAD.objects)}
     oracle = OracleSegmentationDetector(scene.segmentation, prompts)
     objects = frontend.start(
         scene.rgb, scene.depth_m, frontend.arm_mask(scene.segmentation, tuple(SEG_ARM.values())),
         oracle, oracle,
     )  # fmt: skip
+    return frontend, objects
+
+
+def test_frontend_lifts_objects_by_depth_and_builds_tokens_and_image(env_obs):
+    env, obs = env_obs
+    frontend, objects = _start_frontend(env)
+    _, by_keypoints = _start_frontend(env, FrontendParams(object_position="keypoint_centroid"))
     truth = env.object_poses_world()
-    T_cam_world = np.linalg.inv(robot.T_world_cam)
-    for lifted, name in zip(objects, ["croissant", "plate"], strict=True):
+    T_cam_world = np.linalg.inv(env.robot.T_world_cam)
+    for lifted, centroid, name in zip(objects, by_keypoints, ["croissant", "plate"], strict=True):
         true_cam = (T_cam_world @ truth[name])[:3, 3]
-        # Within the visible-surface bias (the bottom is not seen): in this seed's first
+        # Both within the visible-surface bias (the bottom is not seen): in this seed's first
         # observation the arm's start pose hides part of the bread, which moved the lifted
         # position of what is left 3.3 cm; the scene capture has the arms at home.
         assert np.linalg.norm(lifted.T_cam_obj[:3, 3] - true_cam) < 0.01
+        assert np.linalg.norm(centroid.T_cam_obj[:3, 3] - true_cam) < 0.015
         assert len(lifted.keypoints_obj) >= 16
+        # The training frontend's estimator: the lifted contour keypoints' centroid.
+        np.testing.assert_allclose(centroid.keypoints_obj.mean(axis=0), 0.0, atol=1e-9)
+    # The croissant's silhouette seen from above and behind lies towards the camera, as the
+    # human pipeline's estimate does; the centre of all points' extent less so.
+    distance = [np.linalg.norm(o[0].T_cam_obj[:3, 3]) for o in (by_keypoints, objects)]
+    assert distance[0] < distance[1]
+    scene = env.scene_observation
     bread = SEG_FIRST_OBJECT + [o.name for o in SERVE_BREAD.objects].index("croissant")
     assert np.count_nonzero(scene.segmentation == bread) > np.count_nonzero(
         obs.segmentation == bread
@@ -451,7 +465,11 @@ def test_evaluate_flow_registers_one_oracle_evaluation(prefect_harness, data_set
     from storage.registry import Registry
 
     controller = ControllerParams(max_step_rad=0.1)
-    row = evaluate(policy="oracle", trials=1, first_seed=1, plan_every=2, controller=controller)
+    frontend = FrontendParams(object_position="keypoint_centroid")
+    row = evaluate(
+        policy="oracle", trials=1, first_seed=1, plan_every=2, controller=controller,
+        frontend=frontend,
+    )  # fmt: skip
     assert row["trials"] == 1 and row["successes"] == 1 and row["run_id"] == "oracle"
     registry = Registry.from_settings(data_settings)
     (stored,) = evaluations(registry)
@@ -462,6 +480,7 @@ def test_evaluate_flow_registers_one_oracle_evaluation(prefect_harness, data_set
     assert stored.settings["plan_every"] == 2
     assert stored.settings["controller"] == controller.model_dump(mode="json")
     assert stored.settings["env"]["control_hz"] == 10.0
+    assert stored.settings["frontend"] == {"object_position": "keypoint_centroid"}
 
 
 def test_a_trained_agent_plans_on_the_evaluations_torch_threads(monkeypatch, tmp_path):
