@@ -1,5 +1,9 @@
 """Offline metrics on action chunks (issue acceptance): position error in mm (mean distance
-over the chunk's valid steps and hands), rotation error in degrees (geodesic), grasp F1."""
+over the chunk's valid steps and hands), rotation error in degrees (geodesic), grasp F1.
+
+The position error at chunk step 0 and at the last step are kept apart: step 0 restates the
+hand pose the tokens already hold, so its error is what the network fails to copy from its
+input, and the last step's is what it fails to foresee 50 frames ahead."""
 
 from __future__ import annotations
 
@@ -16,11 +20,13 @@ def chunk_metrics(
     pred: np.ndarray, true: np.ndarray, mask: np.ndarray, grasp_threshold: float = 0.6
 ) -> dict[str, float]:
     """pred, true: (N, K, 20) denormalised REF actions; mask: (N, K, 20) bool."""
-    pos_err, rot_err = [], []
+    pos_err, rot_err, first_err, last_err = [], [], [], []
     for hand in range(2):
         valid = mask[..., _HAND_POS[hand]].all(-1)
         d = np.linalg.norm(pred[..., _HAND_POS[hand]] - true[..., _HAND_POS[hand]], axis=-1)
         pos_err.append(d[valid])
+        first_err.append(d[:, 0][valid[:, 0]])
+        last_err.append(d[:, -1][valid[:, -1]])
         angle = rotation_angle(
             matrix_from_rot6d(pred[..., _HAND_ROT[hand]]),
             matrix_from_rot6d(true[..., _HAND_ROT[hand]]),
@@ -33,8 +39,15 @@ def chunk_metrics(
     fp = int(np.sum(closed_pred & ~closed_true))
     fn = int(np.sum(~closed_pred & closed_true))
     pos, rot = np.concatenate(pos_err), np.concatenate(rot_err)
+    first, last = np.concatenate(first_err), np.concatenate(last_err)
     return {
-        "position_error_mm": float(pos.mean() * 1000) if len(pos) else float("nan"),
+        "position_error_mm": _mean_mm(pos),
+        "position_error_step0_mm": _mean_mm(first),
+        "position_error_last_step_mm": _mean_mm(last),
         "rotation_error_deg": float(np.degrees(rot.mean())) if len(rot) else float("nan"),
         "grasp_f1": 1.0 if tp + fp + fn == 0 else 2 * tp / (2 * tp + fp + fn),
     }
+
+
+def _mean_mm(distances_m: np.ndarray) -> float:
+    return float(distances_m.mean() * 1000) if len(distances_m) else float("nan")
