@@ -156,6 +156,7 @@ def lift_object(
     keypoint_mask = np.zeros_like(mask)
     keypoint_mask[uv[:, 1], uv[:, 0]] = True
     keypoints_cam = backproject(keypoint_mask & mask, depth_m, K)
+    # The extent centre when it is chosen, and when no contour keypoint has a depth.
     if position == "keypoint_centroid" and len(keypoints_cam):
         centre = transform_points(T_world_cam, keypoints_cam).mean(axis=0)
     else:
