@@ -13,8 +13,14 @@ from schemas.geometry import rotation_angle
 from schemas.task_specs import SERVE_BREAD
 from sim_eval.controller import MAX_STEP_RAD, ChunkController, ControllerParams, waypoint_indices
 from sim_eval.env import RobotEnv
-from sim_eval.evaluate import AgentSpec, EvalParams, run_evaluation, wilson_interval
-from sim_eval.frontend import FrontendParams, OracleSegmentationDetector, RobotFrontend
+from sim_eval.evaluate import (
+    AgentSpec,
+    EvalParams,
+    run_evaluation,
+    start_frontend,
+    wilson_interval,
+)
+from sim_eval.frontend import FrontendParams
 from sim_eval.ik import ArmIK, IKParams, ee_pose_world
 from sim_eval.mcap_log import RolloutLog, read_log
 from sim_eval.oracle import ScriptedChunk
@@ -295,22 +301,11 @@ def test_bread_still_carried_at_the_limit_is_a_timeout():
 # --- frontend ---------------------------------------------------------------------------------
 
 
-def _start_frontend(env: RobotEnv, params: FrontendParams | None = None):
-    robot, scene = env.robot, env.scene_observation
-    frontend = RobotFrontend(SERVE_BREAD, robot.K, robot.T_world_cam, params)
-    prompts = {o.prompt: SEG_FIRST_OBJECT + i for i, o in enumerate(SERVE_BREAD.objects)}
-    oracle = OracleSegmentationDetector(scene.segmentation, prompts)
-    objects = frontend.start(
-        scene.rgb, scene.depth_m, frontend.arm_mask(scene.segmentation, tuple(SEG_ARM.values())),
-        oracle, oracle,
-    )  # fmt: skip
-    return frontend, objects
-
-
 def test_frontend_lifts_objects_by_depth_and_builds_tokens_and_image(env_obs):
     env, obs = env_obs
-    frontend, objects = _start_frontend(env)
-    _, by_keypoints = _start_frontend(env, FrontendParams(object_position="keypoint_centroid"))
+    frontend = start_frontend(env)
+    objects = frontend.objects
+    by_keypoints = start_frontend(env, FrontendParams(object_position="keypoint_centroid")).objects
     truth = env.object_poses_world()
     T_cam_world = np.linalg.inv(env.robot.T_world_cam)
     for lifted, centroid, name in zip(objects, by_keypoints, ["croissant", "plate"], strict=True):
