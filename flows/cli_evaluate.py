@@ -52,6 +52,11 @@ def evaluate_command(
         "--independent-cage",
         help="cut position and rotation steps separately in the safety cage (default: together)",
     ),
+    close_gate: bool = typer.Option(
+        False,
+        "--close-gate",
+        help="hold a planned close until the arm reaches the plan's close pose or stops",
+    ),
     object_position: str = typer.Option(
         "extent_centre",
         "--object-position",
@@ -97,6 +102,7 @@ def evaluate_command(
                 couple_cage=not independent_cage,
                 look_ahead=look_ahead,
                 max_step_rad=max_step_rad,
+                close_gate=close_gate,
             ),
             frontend=FrontendParams(object_position=object_position),
         )

@@ -41,6 +41,13 @@ constants apply here, precisely:
   the any-rule it would open only when all of steps 0-10 did, and step 0 restates the observed
   closed state: a policy holding the bread over the plate planned the release 21-25 steps
   ahead at every cycle, and the gripper never opened.
+- **Close gate** (`close_gate`, ours): the any-rule fires while the arm is still descending
+  fast: the plan closes 0-0.37 s ahead, the tracked target lags the plan and the gripper shuts
+  in 0.1 s, so fingers closed 2-3 cm above where the plan put them and pinched the bread's top
+  (it slipped, or dropped in transport). With the gate, an open arm whose plan closes first
+  goes to the plan's close pose (the first closed step, not the lift after it) and closes when
+  its measured EE is within 1 cm of that pose, has stopped (a finger resting on the bread), or
+  after 1 s.
 Targets are in REF (the static camera frame); an absent hand's arm is left to hold its home pose.
 """
 
@@ -77,6 +84,13 @@ class ControllerParams(BaseModel):
     max_step_m: float = Field(0.08, gt=0)
     max_step_rad: float = Field(MAX_STEP_RAD, gt=0)
     couple_cage: bool = True  # one shrink factor for position and rotation (docstring)
+    # Close gate (ours; module docstring): an open arm whose plan closes first goes to the
+    # plan's close pose and closes once its measured EE is within `close_gate_m` of it, or has
+    # stopped (under `close_gate_speed_mps`), or after `close_gate_max_s`.
+    close_gate: bool = False
+    close_gate_m: float = Field(0.01, gt=0)
+    close_gate_speed_mps: float = Field(0.02, gt=0)
+    close_gate_max_s: float = Field(1.0, gt=0)
 
 
 @dataclass
@@ -125,6 +139,10 @@ class ChunkController:
         self._latched = np.zeros(2, dtype=bool)
         self._closed = np.zeros(2, dtype=bool)
         self._active = np.zeros(2, dtype=bool)
+        self._wants_close = np.zeros(2, dtype=bool)  # close gate state (ControllerParams)
+        self._pending_s = np.zeros(2)
+        self._last_ee = self.target_p.copy()
+        self._close_p, self._close_R = self.target_p.copy(), self.target_R.copy()
 
     def _blend(self, new_p: np.ndarray, new_R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Blend the new waypoints (J, 2, ...) with the remaining old ones on their overlap."""
@@ -138,15 +156,22 @@ class ChunkController:
         R[:n] = _slerp(old_R[:n], new_R[:n], np.broadcast_to(b[:, None], (n, 2)))
         return p, R
 
-    def update(self, chunk: Chunk) -> ControlTargets:
-        """One cycle's targets from a new plan."""
+    def update(self, chunk: Chunk, T_ref_ee: np.ndarray | None = None) -> ControlTargets:
+        """One cycle's targets from a new plan; `T_ref_ee` (2, 4, 4), the measured EE poses,
+        is needed by the close gate only."""
         p = self.params
         new_p = np.asarray(chunk.positions, dtype=np.float64)[self._index]
         new_R = np.asarray(chunk.rotations, dtype=np.float64)[self._index]
         self._traj_p, self._traj_R = self._blend(new_p, new_R)
         self._active = np.asarray(chunk.hand_mask, dtype=bool)
         grasp = np.asarray(chunk.grasp)
-        closed = np.any(grasp[: p.grasp_horizon] > p.grasp_threshold, axis=0)
+        above = grasp[: p.grasp_horizon] > p.grasp_threshold  # (horizon, 2)
+        closed = np.any(above, axis=0)
+        if p.close_gate:
+            first = np.argmax(above, axis=0)  # the plan's first closed step per arm
+            self._close_p = np.asarray(chunk.positions, dtype=np.float64)[first, [0, 1]]
+            self._close_R = np.asarray(chunk.rotations, dtype=np.float64)[first, [0, 1]]
+            self._wants_close = closed & ~self._closed & self._active
         if p.release_at_waypoint:
             holding = grasp[self._index[0]] > p.grasp_threshold
             closed = np.where(self._closed, holding, closed)
@@ -155,18 +180,42 @@ class ChunkController:
             self._latched |= closed
             closed = closed | self._latched
         self._closed = closed
-        return self._track()
+        return self._track(T_ref_ee)
 
-    def advance(self) -> ControlTargets:
+    def advance(self, T_ref_ee: np.ndarray | None = None) -> ControlTargets:
         """One cycle without a new plan: execute the stored trajectory's next waypoint (a
         plan slower than the control rate; the paper plans every cycle)."""
         if len(self._traj_p) > 1:
             self._traj_p, self._traj_R = self._traj_p[1:], self._traj_R[1:]
-        return self._track()
+        return self._track(T_ref_ee)
 
-    def _track(self) -> ControlTargets:
+    def _gate_close(self, T_ref_ee: np.ndarray | None) -> None:
+        """Hold back a close the plan wants until the arm has arrived or stopped; meanwhile
+        aim the arm at the plan's close pose instead of the waypoints after it."""
+        p = self.params
+        waiting = self._wants_close
+        if T_ref_ee is None:
+            raise ValueError("the close gate needs the measured EE poses (T_ref_ee)")
+        ee = np.asarray(T_ref_ee, dtype=np.float64)[:, :3, 3]
+        speed = np.linalg.norm(ee - self._last_ee, axis=-1) * p.control_hz
+        self._last_ee = ee
+        self._pending_s = np.where(waiting, self._pending_s + 1.0 / p.control_hz, 0.0)
+        arrived = np.linalg.norm(ee - self._close_p, axis=-1) < p.close_gate_m
+        release = (
+            arrived | (speed < p.close_gate_speed_mps) | (self._pending_s > p.close_gate_max_s)
+        )
+        hold = waiting & ~release
+        self._closed = np.where(waiting, ~hold, self._closed)
+        self._latched &= ~hold
+        self._traj_p = np.where(hold[None, :, None], self._close_p[None], self._traj_p)
+        self._traj_R = np.where(hold[None, :, None, None], self._close_R[None], self._traj_R)
+        self._wants_close = waiting & hold
+
+    def _track(self, T_ref_ee: np.ndarray | None) -> ControlTargets:
         """EMA / SLERP towards the trajectory's first waypoint, inside the safety cage."""
         p, active = self.params, self._active
+        if p.close_gate:
+            self._gate_close(T_ref_ee)
         want_p = p.ema_alpha * self._traj_p[0] + (1 - p.ema_alpha) * self.target_p
         want_R = _slerp(self.target_R, self._traj_R[0], p.ema_alpha)
         step = want_p - self.target_p

@@ -286,10 +286,10 @@ def run_trial(
             if cycles % params.plan_every == 0:
                 chunk = agent.plan(obs, inputs)
                 t2 = time.perf_counter()
-                targets = controller.update(chunk)
+                targets = controller.update(chunk, obs.T_cam_ee)
             else:
                 t2 = time.perf_counter()
-                targets = controller.advance()
+                targets = controller.advance(obs.T_cam_ee)
             q = env.ik_targets(targets.T_ref_ee, targets.active)
             t3 = time.perf_counter()
             frame = obs.rgb if inputs is None else np.concatenate([obs.rgb, inputs.image], axis=1)

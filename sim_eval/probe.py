@@ -70,7 +70,7 @@ def probe_policy(
         cycle, done, info = 0, False, {}
         while not done:
             inputs = frontend_step(frontend, obs)
-            targets = controller.update(oracle.plan(obs))
+            targets = controller.update(oracle.plan(obs), obs.T_cam_ee)
             if cycle % params.plan_every == 0:
                 chunk = agent.plan(obs, inputs)
                 T_cam_bread = (

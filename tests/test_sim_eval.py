@@ -238,6 +238,35 @@ def test_closed_gripper_opens_when_the_executed_step_plans_it_open():
         assert ctl.update(_chunk(np.zeros((50, 3)), grasp_until(21))).closed[1] != opens
 
 
+def test_close_gate_holds_a_planned_close_until_the_arm_arrives_or_stops():
+    """The plan closes at step 5 at 2 cm height and lifts after; the arm is 5 cm up."""
+    positions = np.zeros((50, 3))
+    positions[:, 2] = np.where(np.arange(50) < 20, 0.02, 0.10)  # the lift is in the waypoints
+    grasp = np.zeros((50, 2))
+    grasp[5:, 1] = 1.0
+    chunk = _chunk(positions, grasp)
+
+    def ee_at(z: float) -> np.ndarray:
+        T = np.broadcast_to(np.eye(4), (2, 4, 4)).copy()
+        T[:, 2, 3] = z
+        return T
+
+    ctl = ChunkController(ControllerParams(close_gate=True))
+    ctl.reset(ee_at(0.20))
+    out = ctl.update(chunk, ee_at(0.05))  # descending 15 cm in a cycle: held open
+    assert not out.closed[1]
+    assert out.T_ref_ee[1, 2, 3] < 0.20  # aimed down at the close pose, not up the lift
+    assert not ctl.update(chunk, ee_at(0.035)).closed[1]  # still 1.5 cm away, still moving
+    assert ctl.update(chunk, ee_at(0.025)).closed[1]  # within 1 cm: closes
+
+    blocked = ChunkController(ControllerParams(close_gate=True))
+    blocked.reset(ee_at(0.05))
+    assert blocked.update(chunk, ee_at(0.05)).closed[1]  # not moving (a finger on the bread)
+    ungated = ChunkController()
+    ungated.reset(ee_at(0.20))
+    assert ungated.update(chunk, ee_at(0.05)).closed[1]  # the paper's rule closes at once
+
+
 def test_overlap_blend_moves_gradually_from_the_old_plan_to_the_new():
     ctl = ChunkController(ControllerParams(ema_alpha=1.0))
     ctl.reset(np.broadcast_to(np.eye(4), (2, 4, 4)).copy())
