@@ -56,7 +56,6 @@ def test_every_head_and_ablation_switch_runs_and_masks(batch):
         {"use_ict": False, "region_attention": False},
         {"object_motion": False, "trace_2d": False, "latent_consistency": False},
         {"hand_state_queries": True},
-        {"prediction": "chunk"},
     ):
         model = PolicyModel(ModelConfig(**TINY, patch_size=40, **switches))
         loss, parts = training_loss(model, batch, LossConfig())
@@ -88,29 +87,6 @@ def test_hand_state_queries_read_present_hands_only(batch):
         assert no_state.encode_context(obs).query_state is None
 
 
-def test_chunk_prediction_lands_the_sample_on_the_last_clean_chunk(batch):
-    """With a clean-chunk output the last Euler step (t = 0.95) moves x_t exactly onto it, and
-    the velocity MSE is the clean-chunk error scaled by (1 - t)^-2."""
-    torch.manual_seed(0)
-    model = PolicyModel(ModelConfig(**TINY, patch_size=40, prediction="chunk")).eval()
-    x0 = torch.randn(batch["action"].shape, generator=torch.Generator().manual_seed(1))
-    with torch.no_grad():
-        ctx = model.encode_context(batch)
-        sample = sample_chunk(model, ctx, x0, steps=20)
-        x, dt = x0, 1 / 20
-        for i in range(19):
-            x = x + model.velocity(x, torch.full((x.shape[0],), i * dt), ctx) * dt
-        t_last = torch.full((x.shape[0],), 0.95)
-        clean = x + model.velocity(x, t_last, ctx) * 0.05
-        torch.testing.assert_close(sample, clean, rtol=0, atol=1e-5)
-        x1 = batch["action"]
-        t = torch.full((x.shape[0],), 0.5)
-        x_t = 0.5 * x0 + 0.5 * x1
-        v_error = model.velocity(x_t, t, ctx) - (x1 - x0)
-        chunk_error = (x_t + 0.5 * model.velocity(x_t, t, ctx)) - x1
-        torch.testing.assert_close(v_error, chunk_error / 0.5, rtol=1e-4, atol=1e-4)
-
-
 def test_region_attention_sigma_is_learned(batch):
     model = PolicyModel(ModelConfig(**TINY, patch_size=40, region_attention=True))
     loss, _ = training_loss(model, batch, LossConfig())
@@ -118,17 +94,15 @@ def test_region_attention_sigma_is_learned(batch):
     assert model.log_sigma.grad is not None and model.log_sigma.grad.abs() > 0
 
 
-@pytest.mark.parametrize("prediction", ["velocity", "chunk"])
-def test_single_batch_is_fitted_to_near_zero_loss(batch, prediction):
+def test_single_batch_is_fitted_to_near_zero_loss(batch):
     """The classic sanity check: one batch with the same noise and flow times at every step."""
     torch.manual_seed(0)
-    cfg = ModelConfig(**{**TINY, "width": 64}, use_image=False, prediction=prediction)
-    model = PolicyModel(cfg)
+    model = PolicyModel(ModelConfig(**{**TINY, "width": 64}, use_image=False))
     inputs = {k: v[:4] for k, v in batch.items()}
     optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
     weights = dimension_weights(LossConfig())
     losses = []
-    for _ in range(250):
+    for _ in range(150):
         torch.manual_seed(1)  # the same x0 and t every step
         ctx = model.encode_context(inputs)
         loss = flow_matching_loss(model, ctx, inputs["action"], inputs["action_mask"], weights)

@@ -9,7 +9,7 @@
 from __future__ import annotations
 
 import json
-from typing import Any, Literal
+from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -44,11 +44,6 @@ class ModelConfig(_Strict):
     # Aimed at chunk step 0, the current hand pose, which the default network restates 1.8 cm
     # off on held-out frames. Needs use_ict.
     hand_state_queries: bool = False
-    # What the decoder outputs: the velocity (section 3.4), or the clean chunk x1 from which
-    # the velocity is derived as (x1 - x_t) / (1 - t) (ours). With velocity output the network
-    # must cancel the noise x0 it is given, dimension by dimension, to restate even the current
-    # hand pose at chunk step 0; a clean-chunk output needs no such cancellation.
-    prediction: Literal["velocity", "chunk"] = "velocity"
     use_image: bool = True  # ablation switches (section 4.4)
     use_ict: bool = True
     region_attention: bool = True  # eq. region_attention, appendix F.1 "Additional tricks"

@@ -6,9 +6,7 @@ position embedding), mixed by a small transformer encoder. The velocity field is
 decoder over K = 50 action queries (learned positions + the flow time through a sinusoidal
 embedding and an MLP): self-attention over the chunk, cross-attention to the context. With
 `hand_state_queries` (ours, not appendix F.1's) the two hand tokens also enter every query
-directly, so restating the current hand pose at chunk step 0 needs no attention path. With
-`prediction = "chunk"` (ours) the decoder outputs the clean chunk and `velocity` derives the
-velocity from it; the loss is still the velocity MSE of section 3.4. Region
+directly, so restating the current hand pose at chunk step 0 needs no attention path. Region
 attention adds log w(u, v) of eq. region_attention (a Gaussian spotlight on the anchor's 2D
 position, learnable sigma) to the image logits, i.e. it multiplies the attention weights by w.
 The auxiliary heads (object motion, 2D trace, latent consistency) read the same encoded context.
@@ -38,7 +36,6 @@ from schemas.constants import (
 from tasks.policy.config import ModelConfig
 
 _IMAGE_MEAN, _IMAGE_STD = 0.45, 0.25
-CHUNK_PREDICTION_T_FLOOR = 0.05  # 1 - t floor of ModelConfig.prediction = "chunk"
 
 
 @dataclass
@@ -251,14 +248,7 @@ class PolicyModel(nn.Module):
             x = x + ctx.query_state
         for layer, kv in zip(self.decoder, ctx.cross_kv, strict=True):
             x = layer(x, kv, ctx.cross_bias)
-        out = self.action_out(self.out_norm(x))
-        if self.cfg.prediction == "velocity":
-            return out
-        # The network predicts the clean chunk x1; the velocity that moves x_t onto it in the
-        # remaining time. The floor keeps the last Euler step (t = 1 - 1/20) exact and the
-        # training weight (1 - t)^-2 bounded.
-        remaining = (1 - t).clamp_min(CHUNK_PREDICTION_T_FLOOR)[:, None, None]
-        return (out - x_t) / remaining
+        return self.action_out(self.out_norm(x))
 
     def auxiliary(self, ctx: Context) -> dict[str, Tensor]:
         """The enabled auxiliary predictions from an attention-pooled context."""
