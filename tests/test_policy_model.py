@@ -55,7 +55,6 @@ def test_every_head_and_ablation_switch_runs_and_masks(batch):
         {"use_image": False},
         {"use_ict": False, "region_attention": False},
         {"object_motion": False, "trace_2d": False, "latent_consistency": False},
-        {"hand_state_queries": True},
     ):
         model = PolicyModel(ModelConfig(**TINY, patch_size=40, **switches))
         loss, parts = training_loss(model, batch, LossConfig())
@@ -63,28 +62,6 @@ def test_every_head_and_ablation_switch_runs_and_masks(batch):
         assert torch.isfinite(loss)
         heads = {"om", "trace", "lc"} & parts.keys()
         assert heads == (set() if "object_motion" in switches else {"om", "trace", "lc"})
-
-
-def test_hand_state_queries_read_present_hands_only(batch):
-    """The hand tokens reach the queries directly; an absent hand's token values do not."""
-    torch.manual_seed(0)
-    model = PolicyModel(ModelConfig(**TINY, patch_size=40, hand_state_queries=True)).eval()
-    x_t, t = torch.zeros(1, *batch["action"].shape[1:]), torch.full((1,), 0.5)
-    obs = {k: v[:1].clone() for k, v in batch.items()}
-    obs["ict_mask"][0, 0], obs["ict_mask"][0, 1] = False, True  # left absent, right present
-
-    def velocity_after(hand: int, shift: float) -> torch.Tensor:
-        moved = {**obs, "ict": obs["ict"].clone()}
-        moved["ict"][0, hand, 1:4] += shift
-        with torch.no_grad():
-            return model.velocity(x_t, t, model.encode_context(moved))
-
-    base = velocity_after(0, 0.0)
-    torch.testing.assert_close(velocity_after(0, 0.3), base, rtol=0, atol=0)
-    assert (velocity_after(1, 0.3) - base).abs().max() > 1e-3
-    no_state = PolicyModel(ModelConfig(**TINY, patch_size=40)).eval()
-    with torch.no_grad():
-        assert no_state.encode_context(obs).query_state is None
 
 
 def test_region_attention_sigma_is_learned(batch):

@@ -39,11 +39,6 @@ class ModelConfig(_Strict):
     # served 20 of 40 simulated trials; with absolute positions the grasp point is nearly the
     # object token's position, and the same 2000-step training served 30 of 40.
     relative_positions: bool = False
-    # True: the two hand tokens, through an MLP, are added to every action query (ours; appendix
-    # F.1's queries are positions and flow time only, the hand tokens sitting in the context).
-    # Aimed at chunk step 0, the current hand pose, which the default network restates 1.8 cm
-    # off on held-out frames. Needs use_ict.
-    hand_state_queries: bool = False
     use_image: bool = True  # ablation switches (section 4.4)
     use_ict: bool = True
     region_attention: bool = True  # eq. region_attention, appendix F.1 "Additional tricks"

@@ -4,9 +4,7 @@ Context: a learned null token, the ICT tokens (linearly projected, padding maske
 attention) and the image (a patch embedding of the 240x320 frame with a fixed 2D sin-cos
 position embedding), mixed by a small transformer encoder. The velocity field is a transformer
 decoder over K = 50 action queries (learned positions + the flow time through a sinusoidal
-embedding and an MLP): self-attention over the chunk, cross-attention to the context. With
-`hand_state_queries` (ours, not appendix F.1's) the two hand tokens also enter every query
-directly, so restating the current hand pose at chunk step 0 needs no attention path. Region
+embedding and an MLP): self-attention over the chunk, cross-attention to the context. Region
 attention adds log w(u, v) of eq. region_attention (a Gaussian spotlight on the anchor's 2D
 position, learnable sigma) to the image logits, i.e. it multiplies the attention weights by w.
 The auxiliary heads (object motion, 2D trace, latent consistency) read the same encoded context.
@@ -46,7 +44,6 @@ class Context:
     pad_bias: Tensor  # (B, 1, 1, S) 0 or -inf: padding masked out of attention
     cross_bias: Tensor  # (B, 1, 1, S) pad_bias plus the region-attention spotlight
     cross_kv: list[tuple[Tensor, Tensor]]  # per decoder layer: keys, values (B, H, S, D/H)
-    query_state: Tensor | None  # (B, 1, D) the hand tokens, added to every action query
 
 
 def sincos_2d(rows: int, cols: int, width: int) -> Tensor:
@@ -175,10 +172,6 @@ class PolicyModel(nn.Module):
         self.ctx_norm = nn.LayerNorm(D)
 
         self.action_in = nn.Linear(ACTION_DIM, D)
-        # Both hand tokens and their presence flags (ModelConfig.hand_state_queries).
-        hand_state_dim = 2 * TOKEN_DIM + 2
-        use_state = cfg.hand_state_queries and cfg.use_ict
-        self.state_in = MLP(hand_state_dim, D, D) if use_state else None
         self.query_pos = nn.Parameter(torch.randn(horizon, D) * 0.02)
         self.time_mlp = MLP(D, 4 * D, D)
         self.decoder = nn.ModuleList(DecoderLayer(cfg) for _ in range(cfg.layers))
@@ -219,14 +212,7 @@ class PolicyModel(nn.Module):
         x = self.ctx_norm(x)
         cross_bias = pad_bias + torch.cat(spotlight, dim=1)[:, None, None, :]
         kv = [layer.cross_attn.keys_values(x) for layer in self.decoder]
-        state = None
-        if self.state_in is not None:
-            present = obs["ict_mask"][:, :2].to(x.dtype)  # (B, 2)
-            hands = obs["ict"][:, :2] * present[..., None]
-            state = self.state_in(torch.cat([hands.flatten(1), present], dim=1))[:, None]
-        return Context(
-            tokens=x, pad_bias=pad_bias, cross_bias=cross_bias, cross_kv=kv, query_state=state
-        )
+        return Context(tokens=x, pad_bias=pad_bias, cross_bias=cross_bias, cross_kv=kv)
 
     def _spotlight(self, obs: dict[str, Tensor]) -> Tensor:
         """(B, patches) log w(u, v) of eq. region_attention; 0 when off or no anchor."""
@@ -244,8 +230,6 @@ class PolicyModel(nn.Module):
         """v_theta(x_t, t, s): (B, K, 20) noisy chunk, (B,) flow times -> (B, K, 20)."""
         time = self.time_mlp(sinusoidal_time(t, self.cfg.width))
         x = self.action_in(x_t) + self.query_pos + time[:, None]
-        if ctx.query_state is not None:
-            x = x + ctx.query_state
         for layer, kv in zip(self.decoder, ctx.cross_kv, strict=True):
             x = layer(x, kv, ctx.cross_bias)
         return self.action_out(self.out_norm(x))
