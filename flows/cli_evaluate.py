@@ -53,9 +53,10 @@ def evaluate_command(
         help="cut position and rotation steps separately in the safety cage (default: together)",
     ),
     close_gate: bool = typer.Option(
-        False,
-        "--close-gate",
-        help="hold a planned close until the arm reaches the plan's close pose or stops",
+        True,
+        "--close-gate/--no-close-gate",
+        help="hold a planned close until the arm reaches the plan's close pose or stops "
+        "(--no-close-gate: the paper's any-over-horizon rule alone)",
     ),
     object_position: str = typer.Option(
         "extent_centre",

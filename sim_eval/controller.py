@@ -41,13 +41,16 @@ constants apply here, precisely:
   the any-rule it would open only when all of steps 0-10 did, and step 0 restates the observed
   closed state: a policy holding the bread over the plate planned the release 21-25 steps
   ahead at every cycle, and the gripper never opened.
-- **Close gate** (`close_gate`, ours): the any-rule fires while the arm is still descending
-  fast: the plan closes 0-0.37 s ahead, the tracked target lags the plan and the gripper shuts
-  in 0.1 s, so fingers closed 2-3 cm above where the plan put them and pinched the bread's top
-  (it slipped, or dropped in transport). With the gate, an open arm whose plan closes first
-  goes to the plan's close pose (the first closed step, not the lift after it) and closes when
-  its measured EE is within 1 cm of that pose, has stopped (a finger resting on the bread), or
-  after 1 s.
+- **Close gate** (`close_gate`, ours, on by default; the paper states the any-rule alone):
+  the rule fires while the arm is still descending fast. The plan closes 0-0.37 s ahead, the
+  tracked target lags the plan and the gripper shuts in 0.1 s, so the fingers closed 2-3 cm
+  above where the plan put them and pinched the bread's top; it slipped out or dropped in
+  transport. With the gate, an open arm whose plan closes first goes to the plan's close pose
+  (its first closed step, not the lift after it), and closes when its measured EE is within
+  1 cm of that pose, has stopped (a finger resting on the bread), or after 1 s. Three
+  2000-step policies, seeds 0-39, a plan every cycle: 88 of 120 trials with the gate against
+  80 without, drops 7 against 17; the EE closes at the bread's centre height instead of 2-3 cm
+  above it.
 Targets are in REF (the static camera frame); an absent hand's arm is left to hold its home pose.
 """
 
@@ -87,7 +90,7 @@ class ControllerParams(BaseModel):
     # Close gate (ours; module docstring): an open arm whose plan closes first goes to the
     # plan's close pose and closes once its measured EE is within `close_gate_m` of it, or has
     # stopped (under `close_gate_speed_mps`), or after `close_gate_max_s`.
-    close_gate: bool = False
+    close_gate: bool = True
     close_gate_m: float = Field(0.01, gt=0)
     close_gate_speed_mps: float = Field(0.02, gt=0)
     close_gate_max_s: float = Field(1.0, gt=0)
@@ -156,9 +159,9 @@ class ChunkController:
         R[:n] = _slerp(old_R[:n], new_R[:n], np.broadcast_to(b[:, None], (n, 2)))
         return p, R
 
-    def update(self, chunk: Chunk, T_ref_ee: np.ndarray | None = None) -> ControlTargets:
-        """One cycle's targets from a new plan; `T_ref_ee` (2, 4, 4), the measured EE poses,
-        is needed by the close gate only."""
+    def update(self, chunk: Chunk, T_ref_ee: np.ndarray) -> ControlTargets:
+        """One cycle's targets from a new plan; `T_ref_ee` (2, 4, 4): the measured EE poses
+        (the close gate reads them)."""
         p = self.params
         new_p = np.asarray(chunk.positions, dtype=np.float64)[self._index]
         new_R = np.asarray(chunk.rotations, dtype=np.float64)[self._index]
@@ -182,20 +185,18 @@ class ChunkController:
         self._closed = closed
         return self._track(T_ref_ee)
 
-    def advance(self, T_ref_ee: np.ndarray | None = None) -> ControlTargets:
+    def advance(self, T_ref_ee: np.ndarray) -> ControlTargets:
         """One cycle without a new plan: execute the stored trajectory's next waypoint (a
         plan slower than the control rate; the paper plans every cycle)."""
         if len(self._traj_p) > 1:
             self._traj_p, self._traj_R = self._traj_p[1:], self._traj_R[1:]
         return self._track(T_ref_ee)
 
-    def _gate_close(self, T_ref_ee: np.ndarray | None) -> None:
+    def _gate_close(self, T_ref_ee: np.ndarray) -> None:
         """Hold back a close the plan wants until the arm has arrived or stopped; meanwhile
         aim the arm at the plan's close pose instead of the waypoints after it."""
         p = self.params
         waiting = self._wants_close
-        if T_ref_ee is None:
-            raise ValueError("the close gate needs the measured EE poses (T_ref_ee)")
         ee = np.asarray(T_ref_ee, dtype=np.float64)[:, :3, 3]
         speed = np.linalg.norm(ee - self._last_ee, axis=-1) * p.control_hz
         self._last_ee = ee
@@ -211,7 +212,7 @@ class ChunkController:
         self._traj_R = np.where(hold[None, :, None, None], self._close_R[None], self._traj_R)
         self._wants_close = waiting & hold
 
-    def _track(self, T_ref_ee: np.ndarray | None) -> ControlTargets:
+    def _track(self, T_ref_ee: np.ndarray) -> ControlTargets:
         """EMA / SLERP towards the trajectory's first waypoint, inside the safety cage."""
         p, active = self.params, self._active
         if p.close_gate:

@@ -160,16 +160,20 @@ def _chunk(positions, grasp=None, hand_mask=(False, True)):
     return ScriptedChunk(pos, rot, g, np.array(hand_mask))
 
 
+# Both arms at the REF origin; measured there too, so the close gate sees an arm at rest.
+HOME = np.broadcast_to(np.eye(4), (2, 4, 4)).copy()
+
+
 def test_waypoints_start_at_the_look_ahead_and_step_by_the_stride():
     assert waypoint_indices(ControllerParams()).tolist() == list(range(25, 50, 2))
 
 
 def test_first_target_is_the_ema_of_the_look_ahead_step_inside_the_cage():
     ctl = ChunkController()
-    ctl.reset(np.broadcast_to(np.eye(4), (2, 4, 4)).copy())
+    ctl.reset(HOME)
     positions = np.zeros((50, 3))
     positions[:, 0] = np.arange(50) * 0.001  # step 25 is 2.5 cm ahead
-    out = ctl.update(_chunk(positions))
+    out = ctl.update(_chunk(positions), HOME)
     assert out.T_ref_ee[1, 0, 3] == pytest.approx(0.5 * 0.025)
     assert out.T_ref_ee[0, 0, 3] == 0.0  # the absent arm is not driven
     assert not out.caged.any()
@@ -184,8 +188,8 @@ def _turning_chunk(distance_m: float):
 
 def test_safety_cage_limits_position_and_rotation_steps_independently():
     ctl = ChunkController(ControllerParams(couple_cage=False))
-    ctl.reset(np.broadcast_to(np.eye(4), (2, 4, 4)).copy())
-    out = ctl.update(_turning_chunk(2.0))
+    ctl.reset(HOME)
+    out = ctl.update(_turning_chunk(2.0), HOME)
     assert np.linalg.norm(out.T_ref_ee[1, :3, 3]) == pytest.approx(0.08)
     assert rotation_angle(out.T_ref_ee[1, :3, :3], np.eye(3)) == pytest.approx(MAX_STEP_RAD)
     assert out.caged[1]
@@ -193,10 +197,10 @@ def test_safety_cage_limits_position_and_rotation_steps_independently():
 
 def test_coupled_cage_shrinks_position_and_rotation_by_the_same_fraction():
     ctl = ChunkController()
-    ctl.reset(np.broadcast_to(np.eye(4), (2, 4, 4)).copy())
+    ctl.reset(HOME)
     # EMA 0.5: the wanted step is 5 cm and 45 degrees; the rotation limit cuts it to
     # MAX_STEP_RAD, and the position moves the same fraction of its 5 cm, not the whole 5 cm.
-    out = ctl.update(_turning_chunk(0.1))
+    out = ctl.update(_turning_chunk(0.1), HOME)
     fraction = MAX_STEP_RAD / (np.pi / 4)
     assert rotation_angle(out.T_ref_ee[1, :3, :3], np.eye(3)) == pytest.approx(MAX_STEP_RAD)
     assert np.linalg.norm(out.T_ref_ee[1, :3, 3]) == pytest.approx(0.05 * fraction)
@@ -207,20 +211,20 @@ def test_gripper_closes_when_any_step_exceeds_the_threshold_and_the_latch_holds_
     grasp = np.zeros((50, 2))
     grasp[49, 1] = 0.61
     paper = ChunkController(ControllerParams(grasp_horizon=50))  # the whole chunk
-    paper.reset(np.broadcast_to(np.eye(4), (2, 4, 4)).copy())
-    assert paper.update(_chunk(np.zeros((50, 3)), grasp)).closed.tolist() == [False, True]
+    paper.reset(HOME)
+    assert paper.update(_chunk(np.zeros((50, 3)), grasp), HOME).closed.tolist() == [False, True]
     grasp[49, 1] = 0.59
-    assert not paper.update(_chunk(np.zeros((50, 3)), grasp)).closed.any()
+    assert not paper.update(_chunk(np.zeros((50, 3)), grasp), HOME).closed.any()
     near = ChunkController()  # the default reads steps 0-10
-    near.reset(np.broadcast_to(np.eye(4), (2, 4, 4)).copy())
+    near.reset(HOME)
     grasp[49, 1] = grasp[11, 1] = 0.61
-    assert not near.update(_chunk(np.zeros((50, 3)), grasp)).closed.any()
+    assert not near.update(_chunk(np.zeros((50, 3)), grasp), HOME).closed.any()
     grasp[10, 1] = 0.61
-    assert near.update(_chunk(np.zeros((50, 3)), grasp)).closed[1]
+    assert near.update(_chunk(np.zeros((50, 3)), grasp), HOME).closed[1]
     latched = ChunkController(ControllerParams(grasp_latch=True))
-    latched.reset(np.broadcast_to(np.eye(4), (2, 4, 4)).copy())
-    latched.update(_chunk(np.zeros((50, 3)), np.ones((50, 2))))
-    assert latched.update(_chunk(np.zeros((50, 3)))).closed[1]
+    latched.reset(HOME)
+    latched.update(_chunk(np.zeros((50, 3)), np.ones((50, 2))), HOME)
+    assert latched.update(_chunk(np.zeros((50, 3))), HOME).closed[1]
 
 
 def test_closed_gripper_opens_when_the_executed_step_plans_it_open():
@@ -231,11 +235,13 @@ def test_closed_gripper_opens_when_the_executed_step_plans_it_open():
 
     for release_at_waypoint, opens in ((True, True), (False, False)):
         ctl = ChunkController(ControllerParams(release_at_waypoint=release_at_waypoint))
-        ctl.reset(np.broadcast_to(np.eye(4), (2, 4, 4)).copy())
-        assert ctl.update(_chunk(np.zeros((50, 3)), grasp_until(50))).closed[1]
-        assert ctl.update(_chunk(np.zeros((50, 3)), grasp_until(30))).closed[1]  # step 25 held
+        ctl.reset(HOME)
+        assert ctl.update(_chunk(np.zeros((50, 3)), grasp_until(50)), HOME).closed[1]
+        assert ctl.update(_chunk(np.zeros((50, 3)), grasp_until(30)), HOME).closed[
+            1
+        ]  # step 25 held
         # Released 21 steps ahead: steps 0-10 still closed, the executed step 25 open.
-        assert ctl.update(_chunk(np.zeros((50, 3)), grasp_until(21))).closed[1] != opens
+        assert ctl.update(_chunk(np.zeros((50, 3)), grasp_until(21)), HOME).closed[1] != opens
 
 
 def test_close_gate_holds_a_planned_close_until_the_arm_arrives_or_stops():
@@ -262,16 +268,16 @@ def test_close_gate_holds_a_planned_close_until_the_arm_arrives_or_stops():
     blocked = ChunkController(ControllerParams(close_gate=True))
     blocked.reset(ee_at(0.05))
     assert blocked.update(chunk, ee_at(0.05)).closed[1]  # not moving (a finger on the bread)
-    ungated = ChunkController()
+    ungated = ChunkController(ControllerParams(close_gate=False))
     ungated.reset(ee_at(0.20))
     assert ungated.update(chunk, ee_at(0.05)).closed[1]  # the paper's rule closes at once
 
 
 def test_overlap_blend_moves_gradually_from_the_old_plan_to_the_new():
     ctl = ChunkController(ControllerParams(ema_alpha=1.0))
-    ctl.reset(np.broadcast_to(np.eye(4), (2, 4, 4)).copy())
-    ctl.update(_chunk(np.zeros((50, 3))))
-    out = ctl.update(_chunk(np.full((50, 3), 0.012)))
+    ctl.reset(HOME)
+    ctl.update(_chunk(np.zeros((50, 3))), HOME)
+    out = ctl.update(_chunk(np.full((50, 3), 0.012)), HOME)
     # First overlap waypoint: 1/12 of the new plan, 11/12 of the old one.
     assert out.T_ref_ee[1, :3, 3] == pytest.approx(np.full(3, 0.001))
 
