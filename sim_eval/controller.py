@@ -210,7 +210,7 @@ class ChunkController:
         self._latched &= ~hold
         self._traj_p = np.where(hold[None, :, None], self._close_p[None], self._traj_p)
         self._traj_R = np.where(hold[None, :, None, None], self._close_R[None], self._traj_R)
-        self._wants_close = waiting & hold
+        self._wants_close = hold
 
     def _track(self, T_ref_ee: np.ndarray) -> ControlTargets:
         """EMA / SLERP towards the trajectory's first waypoint, inside the safety cage."""

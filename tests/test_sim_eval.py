@@ -237,9 +237,8 @@ def test_closed_gripper_opens_when_the_executed_step_plans_it_open():
         ctl = ChunkController(ControllerParams(release_at_waypoint=release_at_waypoint))
         ctl.reset(HOME)
         assert ctl.update(_chunk(np.zeros((50, 3)), grasp_until(50)), HOME).closed[1]
-        assert ctl.update(_chunk(np.zeros((50, 3)), grasp_until(30)), HOME).closed[
-            1
-        ]  # step 25 held
+        # Step 25 still planned closed: held.
+        assert ctl.update(_chunk(np.zeros((50, 3)), grasp_until(30)), HOME).closed[1]
         # Released 21 steps ahead: steps 0-10 still closed, the executed step 25 open.
         assert ctl.update(_chunk(np.zeros((50, 3)), grasp_until(21)), HOME).closed[1] != opens
 
