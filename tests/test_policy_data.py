@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from schemas.constants import CHUNK_SIZE
+from schemas.geometry import matrix_from_rot6d
 from tasks.policy.config import AugmentConfig
 from tasks.policy.data import (
     POS_DIMS,
@@ -117,6 +118,7 @@ def test_ref_shift_moves_every_ref_pose_together_and_keeps_the_hand_object_block
     quiet = {
         "substep_p": 0.0, "target_pos_noise_m": 0.0, "target_rot_noise_deg": 0.0,
         "state_noise_pos": 0.0, "state_noise_rot": 0.0, "state_noise_grasp": 0.0,
+        "recovery_p": 0.0,
     }  # fmt: skip
     frames = data.frames("train")[::9][:16]
     plain = make_batch(data, norm, frames, None, AugmentConfig())
@@ -151,6 +153,47 @@ def test_ref_shift_moves_every_ref_pose_together_and_keeps_the_hand_object_block
     np.testing.assert_allclose(
         offset_lengths(moved)[present[..., 0]], offset_lengths(plain)[present[..., 0]], atol=1e-5
     )
+
+
+def test_recovery_moves_an_open_hand_consistently_and_returns_it_to_the_demonstration(data, norm):
+    quiet = {
+        "substep_p": 0.0, "target_pos_noise_m": 0.0, "target_rot_noise_deg": 0.0,
+        "state_noise_pos": 0.0, "state_noise_rot": 0.0, "state_noise_grasp": 0.0,
+        "ref_shift_m": 0.0, "ref_rotation_deg": 0.0,
+    }  # fmt: skip
+    cfg = AugmentConfig(**quiet, recovery_p=1.0)
+    frames = data.frames("train")[::7][:64]
+    plain = make_batch(data, norm, frames, None, cfg)
+    rec = make_batch(data, norm, frames, np.random.default_rng(5), cfg)
+    delta = rec["hand_pos"][:, 1] - plain["hand_pos"][:, 1]  # serve_bread: the right hand
+    moved = np.linalg.norm(delta, axis=-1) > 1e-9
+    open_hand = plain["ict"][:, 1, 28] < 0.5
+    np.testing.assert_array_equal(moved, open_hand & plain["ict_mask"][:, 1])
+    assert 10 < moved.sum() < len(frames)  # the closed hands stay where they are
+    np.testing.assert_allclose(rec["ict"][~moved], plain["ict"][~moved], atol=1e-6)
+
+    # Every object's block for the right hand still reads T_e^-1 T_hand.
+    p_hand = rec["ict"][:, 1, 1:4] * 0.5
+    for e in range(2, rec["ict"].shape[1]):
+        present = rec["ict_mask"][:, e]
+        R_e = matrix_from_rot6d(rec["ict"][present, e, 4:10])
+        expected = np.einsum("bji,bj->bi", R_e, p_hand[present] - rec["ict"][present, e, 1:4] * 0.5)
+        np.testing.assert_allclose(rec["ict"][present, e, 19:22] * 0.5, expected, atol=1e-5)
+
+    # The chunk starts at the moved hand, then replays the demonstration from where it was,
+    # delayed by the return at 0.1 m/s; its grasp is not supervised.
+    ref = lambda b: norm.denormalise_actions(b["action"], b["hand_pos"])[..., 10:13]  # noqa: E731
+    rec_pos, plain_pos = ref(rec), ref(plain)
+    for b in np.flatnonzero(moved):
+        k_r = int(np.ceil(np.linalg.norm(delta[b]) / (0.1 / 30)))
+        np.testing.assert_allclose(rec_pos[b, 0], plain_pos[b, 0] + delta[b], atol=1e-5)
+        valid = rec["action_mask"][b, k_r:, 10]
+        assert valid.any()
+        np.testing.assert_allclose(
+            rec_pos[b, k_r:][valid], plain_pos[b, : CHUNK_SIZE - k_r][valid], atol=1e-5
+        )
+        assert not rec["action_mask"][b, :, 19].any()
+    np.testing.assert_array_equal(rec["action_mask"][~moved], plain["action_mask"][~moved])
 
 
 def test_state_noise_leaves_the_blocks_of_an_absent_hand_zero(data):

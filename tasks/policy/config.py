@@ -96,6 +96,17 @@ class AugmentConfig(_Strict):
     state_noise_pos: float = 0.004
     state_noise_rot: float = 0.01
     state_noise_grasp: float = 0.02
+    # Recovery labels (ours, not in the paper; in the spirit of DART, Laskey et al. 2017): with
+    # probability `recovery_p` an open hand of a sample is moved by N(0, `recovery_sigma_m`) per
+    # axis in REF, every token block that refers to it moving consistently, and its chunk is
+    # relabelled as a return: back to the demonstrated pose at `recovery_speed_mps`, then the
+    # demonstration, delayed by the return. 45 demonstrations cover the hand's path and little
+    # beside it; a robot that drifted 8 cm beside the bread sat there with its grasp open.
+    # 6000-step trainings, seeds 0-39 on the robot: 32 and 30 of 40 against 27 and 22 without
+    # (training seeds 1 and 2; README).
+    recovery_p: float = Field(0.5, ge=0.0, le=1.0)
+    recovery_sigma_m: float = Field(0.02, ge=0.0)
+    recovery_speed_mps: float = Field(0.10, gt=0.0)
 
 
 class TrainConfig(_Strict):

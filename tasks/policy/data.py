@@ -35,15 +35,18 @@ from schemas.constants import (
     MAX_ENTITIES,
     MAX_OBJECTS,
     NUM_TRACE_KEYPOINTS,
+    POLICY_FPS,
     POLICY_IMAGE_HEIGHT,
     POLICY_IMAGE_WIDTH,
     POSE9,
     TOKEN_DIM,
     TOKEN_E_T_LH,
     TOKEN_E_T_RH,
+    TOKEN_GRASP,
     TOKEN_TRANSLATION_SCALE_M,
 )
 from schemas.errors import HumanEgoError
+from schemas.geometry import matrix_from_rot6d
 from storage.datasets import open_dataset
 from tasks.policy.config import AugmentConfig
 
@@ -427,6 +430,57 @@ def shift_ref(
     anchor[:] = np.where(anchor_mask[..., None], moved, anchor)
 
 
+def recover_hands(
+    rng: np.random.Generator,
+    cfg: AugmentConfig,
+    ict: np.ndarray,
+    ict_mask: np.ndarray,
+    action: np.ndarray,
+    action_mask: np.ndarray,
+) -> None:
+    """In place: recovery labels (AugmentConfig.recovery_p) on the current tokens (B, E, 29)
+    and the chunks (B, K, 20) with their mask.
+
+    A chosen hand h, present and open, moves by delta in REF. Its token's REF translation and
+    the h-block of every other present entity e (T_e^-1 T_h: translation + R_e^T delta) move
+    with it, and h's block for the other hand (- R_h^T delta); the image keeps the true hand.
+    Its chunk becomes a return: step k < k_r = ceil(|delta| / (speed / fps)) is the current
+    pose shifted by delta (1 - k / k_r); from k_r on the demonstration's pose at step k - k_r.
+    Its grasp is not supervised: relabelled open during the return, the close came later at
+    every hand near the bread, and the robot hovered there with the close always ahead. The
+    other entities' blocks and every auxiliary target stay as they are.
+    """
+    B, K = action.shape[:2]
+    step_m = cfg.recovery_speed_mps / POLICY_FPS
+    for h, block in ((0, TOKEN_E_T_LH), (1, TOKEN_E_T_RH)):
+        chosen = (
+            ict_mask[:, h]
+            & (ict[:, h, TOKEN_GRASP.start] < 0.5)
+            & action_mask[:, 0, ACTION_GRASP[h]]
+        )
+        chosen &= rng.random(B) < cfg.recovery_p
+        for b in np.flatnonzero(chosen):
+            delta = rng.standard_normal(3) * cfg.recovery_sigma_m
+            R = matrix_from_rot6d(ict[b, :, 4:10])  # (E, 3, 3): each entity's REF rotation
+            ict[b, h, 1:4] += delta / TOKEN_TRANSLATION_SCALE_M
+            others = ict_mask[b] & (np.arange(len(ict_mask[b])) != h)
+            moved = np.einsum("eji,j->ei", R, delta) / TOKEN_TRANSLATION_SCALE_M
+            ict[b, others, block.start : block.start + 3] += moved[others]
+            other_hand = 1 - h
+            if ict_mask[b, other_hand]:
+                other_block = TOKEN_E_T_RH if h == 0 else TOKEN_E_T_LH
+                ict[b, h, other_block.start : other_block.start + 3] -= moved[h]
+            k_r = math.ceil(float(np.linalg.norm(delta)) / step_m)
+            k = np.arange(K)
+            source = np.maximum(k - k_r, 0)
+            dims = np.r_[ACTION_POS[h], ACTION_ROT[h]]
+            action[b][:, dims] = action[b][source][:, dims]
+            action_mask[b][:, dims] = action_mask[b][source][:, dims]
+            action_mask[b, :, ACTION_GRASP[h]] = False
+            returning = k < k_r
+            action[b, returning, ACTION_POS[h]] += delta * (1 - k[returning, None] / max(k_r, 1))
+
+
 # --- batches ----------------------------------------------------------------------------------
 
 
@@ -472,6 +526,7 @@ def make_batch(
     if augment:
         shift_ref(rng, cfg, ict_all, ict_mask_all, action, action_mask, anchor, anchor_mask)
         ict, ict_mask = ict_all[:, 0], ict_mask_all[:, 0]
+        recover_hands(rng, cfg, ict, ict_mask, action, action_mask)
         # Target noise (appendix F.1 ii): 1 mm on positions, 0.5 degrees on rotations.
         action[..., POS_DIMS] += rng.standard_normal((B, K, 6)) * cfg.target_pos_noise_m
         R = _small_rotations(rng, (B, K, 2), math.radians(cfg.target_rot_noise_deg))
