@@ -102,8 +102,8 @@ class AugmentConfig(_Strict):
     # relabelled as a return: back to the demonstrated pose at `recovery_speed_mps`, then the
     # demonstration, delayed by the return. 45 demonstrations cover the hand's path and little
     # beside it; a robot that drifted 8 cm beside the bread sat there with its grasp open.
-    # 6000-step trainings, seeds 0-39 on the robot: 32 and 30 of 40 against 27 and 22 without
-    # (training seeds 1 and 2; README).
+    # 6000-step trainings, seeds 0-39 on the robot: 29, 32 and 30 of 40 against 31, 27 and 22
+    # without (training seeds 0, 1 and 2; README).
     recovery_p: float = Field(0.5, ge=0.0, le=1.0)
     recovery_sigma_m: float = Field(0.02, ge=0.0)
     recovery_speed_mps: float = Field(0.10, gt=0.0)
