@@ -448,7 +448,7 @@ def recover_hands(
     pose shifted by delta (1 - k / k_r); from k_r on the demonstration's pose at step k - k_r.
     Its grasp is not supervised: relabelled open during the return, the close came later at
     every hand near the bread, and the robot hovered there with the close always ahead. The
-    other entities' blocks and every auxiliary target stay as they are.
+    other entities' REF poses and every auxiliary target stay as they are.
     """
     B, K = action.shape[:2]
     step_m = cfg.recovery_speed_mps / POLICY_FPS
