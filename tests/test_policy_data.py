@@ -23,6 +23,12 @@ from tasks.policy.data import (
     random_crop_box,
 )
 
+# The augmentations that blur a batch's geometry; a test of one other augmentation turns them off.
+NO_TARGET_OR_STATE_NOISE = {
+    "substep_p": 0.0, "target_pos_noise_m": 0.0, "target_rot_noise_deg": 0.0,
+    "state_noise_pos": 0.0, "state_noise_rot": 0.0, "state_noise_grasp": 0.0,
+}  # fmt: skip
+
 
 @pytest.fixture(scope="module")
 def data(small_dataset):
@@ -115,11 +121,7 @@ def test_augmented_batch_moves_anchor_and_trace_together(data, norm):
 
 
 def test_ref_shift_moves_every_ref_pose_together_and_keeps_the_hand_object_blocks(data, norm):
-    quiet = {
-        "substep_p": 0.0, "target_pos_noise_m": 0.0, "target_rot_noise_deg": 0.0,
-        "state_noise_pos": 0.0, "state_noise_rot": 0.0, "state_noise_grasp": 0.0,
-        "recovery_p": 0.0,
-    }  # fmt: skip
+    quiet = {**NO_TARGET_OR_STATE_NOISE, "recovery_p": 0.0}
     frames = data.frames("train")[::9][:16]
     plain = make_batch(data, norm, frames, None, AugmentConfig())
     moved = make_batch(data, norm, frames, np.random.default_rng(3), AugmentConfig(**quiet))
@@ -156,11 +158,7 @@ def test_ref_shift_moves_every_ref_pose_together_and_keeps_the_hand_object_block
 
 
 def test_recovery_moves_an_open_hand_consistently_and_returns_it_to_the_demonstration(data, norm):
-    quiet = {
-        "substep_p": 0.0, "target_pos_noise_m": 0.0, "target_rot_noise_deg": 0.0,
-        "state_noise_pos": 0.0, "state_noise_rot": 0.0, "state_noise_grasp": 0.0,
-        "ref_shift_m": 0.0, "ref_rotation_deg": 0.0,
-    }  # fmt: skip
+    quiet = {**NO_TARGET_OR_STATE_NOISE, "ref_shift_m": 0.0, "ref_rotation_deg": 0.0}
     cfg = AugmentConfig(**quiet, recovery_p=1.0)
     frames = data.frames("train")[::7][:64]
     plain = make_batch(data, norm, frames, None, cfg)

@@ -452,7 +452,9 @@ def recover_hands(
     """
     B, K = action.shape[:2]
     step_m = cfg.recovery_speed_mps / POLICY_FPS
-    for h, block in ((0, TOKEN_E_T_LH), (1, TOKEN_E_T_RH)):
+    k = np.arange(K)
+    hand_blocks = (TOKEN_E_T_LH, TOKEN_E_T_RH)
+    for h, block in enumerate(hand_blocks):
         chosen = (
             ict_mask[:, h]
             & (ict[:, h, TOKEN_GRASP.start] < 0.5)
@@ -466,12 +468,10 @@ def recover_hands(
             others = ict_mask[b] & (np.arange(len(ict_mask[b])) != h)
             moved = np.einsum("eji,j->ei", R, delta) / TOKEN_TRANSLATION_SCALE_M
             ict[b, others, block.start : block.start + 3] += moved[others]
-            other_hand = 1 - h
-            if ict_mask[b, other_hand]:
-                other_block = TOKEN_E_T_RH if h == 0 else TOKEN_E_T_LH
+            if ict_mask[b, 1 - h]:
+                other_block = hand_blocks[1 - h]
                 ict[b, h, other_block.start : other_block.start + 3] -= moved[h]
             k_r = math.ceil(float(np.linalg.norm(delta)) / step_m)
-            k = np.arange(K)
             source = np.maximum(k - k_r, 0)
             dims = np.r_[ACTION_POS[h], ACTION_ROT[h]]
             action[b][:, dims] = action[b][source][:, dims]
