@@ -121,7 +121,7 @@ def test_augmented_batch_moves_anchor_and_trace_together(data, norm):
 
 
 def test_ref_shift_moves_every_ref_pose_together_and_keeps_the_hand_object_blocks(data, norm):
-    quiet = {**NO_TARGET_OR_STATE_NOISE, "recovery_p": 0.0, "grip_offset_p": 0.0}
+    quiet = {**NO_TARGET_OR_STATE_NOISE, "recovery_p": 0.0}
     frames = data.frames("train")[::9][:16]
     plain = make_batch(data, norm, frames, None, AugmentConfig())
     moved = make_batch(data, norm, frames, np.random.default_rng(3), AugmentConfig(**quiet))
@@ -159,7 +159,7 @@ def test_ref_shift_moves_every_ref_pose_together_and_keeps_the_hand_object_block
 
 def test_recovery_moves_an_open_hand_consistently_and_returns_it_to_the_demonstration(data, norm):
     quiet = {**NO_TARGET_OR_STATE_NOISE, "ref_shift_m": 0.0, "ref_rotation_deg": 0.0}
-    cfg = AugmentConfig(**quiet, recovery_p=1.0, grip_offset_p=0.0)
+    cfg = AugmentConfig(**quiet, recovery_p=1.0)
     frames = data.frames("train")[::7][:64]
     plain = make_batch(data, norm, frames, None, cfg)
     rec = make_batch(data, norm, frames, np.random.default_rng(5), cfg)
@@ -192,40 +192,6 @@ def test_recovery_moves_an_open_hand_consistently_and_returns_it_to_the_demonstr
         )
         assert not rec["action_mask"][b, :, 19].any()
     np.testing.assert_array_equal(rec["action_mask"][~moved], plain["action_mask"][~moved])
-
-
-def test_grip_offset_moves_a_closed_hand_off_its_object_and_the_chunk_with_it(data, norm):
-    quiet = {**NO_TARGET_OR_STATE_NOISE, "ref_shift_m": 0.0, "ref_rotation_deg": 0.0}
-    cfg = AugmentConfig(**quiet, recovery_p=0.0, grip_offset_p=1.0)
-    frames = data.frames("train")[::7][:64]
-    plain = make_batch(data, norm, frames, None, cfg)
-    off = make_batch(data, norm, frames, np.random.default_rng(5), cfg)
-    delta = off["hand_pos"][:, 1] - plain["hand_pos"][:, 1]  # serve_bread: the right hand
-    moved = np.linalg.norm(delta, axis=-1) > 1e-9
-    closed = plain["ict"][:, 1, 28] >= 0.5
-    np.testing.assert_array_equal(moved, closed & plain["ict_mask"][:, 1])
-    assert 5 < moved.sum() < len(frames)  # the open hands stay where they are
-    np.testing.assert_allclose(off["ict"][~moved], plain["ict"][~moved], atol=1e-6)
-
-    # The objects stay in REF; their blocks for the right hand read T_e^-1 T_hand at the new
-    # offset (the held bread's included).
-    np.testing.assert_allclose(off["ict"][:, 2:, :10], plain["ict"][:, 2:, :10], atol=1e-6)
-    p_hand = off["ict"][:, 1, 1:4] * 0.5
-    for e in range(2, off["ict"].shape[1]):
-        present = off["ict_mask"][:, e]
-        R_e = matrix_from_rot6d(off["ict"][present, e, 4:10])
-        expected = np.einsum("bji,bj->bi", R_e, p_hand[present] - off["ict"][present, e, 1:4] * 0.5)
-        np.testing.assert_allclose(off["ict"][present, e, 19:22] * 0.5, expected, atol=1e-5)
-
-    # The chunk is the demonstration moved by the same offset at every step, grasp labels kept.
-    ref = lambda b: norm.denormalise_actions(b["action"], b["hand_pos"])  # noqa: E731
-    off_ref, plain_ref = ref(off), ref(plain)
-    valid = plain["action_mask"][moved][..., 10]
-    shifted = off_ref[moved][..., 10:13] - plain_ref[moved][..., 10:13]
-    expected = np.broadcast_to(delta[moved][:, None], shifted.shape)
-    np.testing.assert_allclose(shifted[valid], expected[valid], atol=1e-5)
-    np.testing.assert_allclose(off_ref[..., 19], plain_ref[..., 19], atol=1e-6)
-    np.testing.assert_array_equal(off["action_mask"], plain["action_mask"])
 
 
 def test_state_noise_leaves_the_blocks_of_an_absent_hand_zero(data):

@@ -107,13 +107,6 @@ class AugmentConfig(_Strict):
     recovery_p: float = Field(0.5, ge=0.0, le=1.0)
     recovery_sigma_m: float = Field(0.02, ge=0.0)
     recovery_speed_mps: float = Field(0.10, gt=0.0)
-    # Grip offsets (ours, the closed-hand half of the recovery labels): with probability
-    # `grip_offset_p` a closed hand is moved by N(0, `grip_offset_sigma_m`) per axis while the
-    # object it holds stays, and its chunk is the demonstration moved with it. Under the latch
-    # the object-hand block keeps whatever offset the robot closed at; the 45 demonstrations
-    # grip near one offset; aimed at the robot that closed well off it and then never lifted.
-    grip_offset_p: float = Field(0.5, ge=0.0, le=1.0)
-    grip_offset_sigma_m: float = Field(0.015, ge=0.0)
 
 
 class TrainConfig(_Strict):

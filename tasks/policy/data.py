@@ -430,24 +430,6 @@ def shift_ref(
     anchor[:] = np.where(anchor_mask[..., None], moved, anchor)
 
 
-def _move_hand_token(
-    ict: np.ndarray, ict_mask: np.ndarray, b: int, h: int, delta: np.ndarray
-) -> None:
-    """In place: hand h of sample b moves by delta (3,) in REF, every block that refers to it
-    with it: its REF translation, the h-block of every other present entity e (T_e^-1 T_h:
-    + R_e^T delta), and h's block for the other hand (- R_h^T delta)."""
-    hand_blocks = (TOKEN_E_T_LH, TOKEN_E_T_RH)
-    block = hand_blocks[h]
-    R = matrix_from_rot6d(ict[b, :, 4:10])  # (E, 3, 3): each entity's REF rotation
-    ict[b, h, 1:4] += delta / TOKEN_TRANSLATION_SCALE_M
-    others = ict_mask[b] & (np.arange(len(ict_mask[b])) != h)
-    moved = np.einsum("eji,j->ei", R, delta) / TOKEN_TRANSLATION_SCALE_M
-    ict[b, others, block.start : block.start + 3] += moved[others]
-    if ict_mask[b, 1 - h]:
-        other_block = hand_blocks[1 - h]
-        ict[b, h, other_block.start : other_block.start + 3] -= moved[h]
-
-
 def recover_hands(
     rng: np.random.Generator,
     cfg: AugmentConfig,
@@ -456,44 +438,47 @@ def recover_hands(
     action: np.ndarray,
     action_mask: np.ndarray,
 ) -> None:
-    """In place: recovery labels (AugmentConfig.recovery_p, grip_offset_p) on the current
-    tokens (B, E, 29) and the chunks (B, K, 20) with their mask; the image keeps the true hand.
+    """In place: recovery labels (AugmentConfig.recovery_p) on the current tokens (B, E, 29)
+    and the chunks (B, K, 20) with their mask.
 
-    An open hand h moves by delta in REF (`_move_hand_token`) and its chunk becomes a return:
-    step k < k_r = ceil(|delta| / (speed / fps)) is the current pose shifted by
-    delta (1 - k / k_r); from k_r on the demonstration's pose at step k - k_r. Its grasp is not
-    supervised: relabelled open during the return, the close came later at every hand near the
-    bread, and the robot hovered there with the close always ahead.
-    A closed hand moves by delta while its object stays: it holds the object at another offset
-    (under the latch the object-hand block is frozen at whatever offset the robot closed with).
-    Its chunk is the demonstration shifted by delta, so the held object follows the
-    demonstrated path; the grasp keeps its labels.
-    The other entities' REF poses and every auxiliary target stay as they are.
+    A chosen hand h, present and open, moves by delta in REF. Its token's REF translation and
+    the h-block of every other present entity e (T_e^-1 T_h: translation + R_e^T delta) move
+    with it, and h's block for the other hand (- R_h^T delta); the image keeps the true hand.
+    Its chunk becomes a return: step k < k_r = ceil(|delta| / (speed / fps)) is the current
+    pose shifted by delta (1 - k / k_r); from k_r on the demonstration's pose at step k - k_r.
+    Its grasp is not supervised: relabelled open during the return, the close came later at
+    every hand near the bread, and the robot hovered there with the close always ahead. The
+    other entities' REF poses and every auxiliary target stay as they are.
     """
     B, K = action.shape[:2]
     step_m = cfg.recovery_speed_mps / POLICY_FPS
     k = np.arange(K)
-    for h in range(2):
-        present = ict_mask[:, h] & action_mask[:, 0, ACTION_GRASP[h]]
-        is_open = ict[:, h, TOKEN_GRASP.start] < 0.5
-        draw = rng.random(B)
-        returning_hands = present & is_open & (draw < cfg.recovery_p)
-        offset_hands = present & ~is_open & (draw < cfg.grip_offset_p)
-        dims = np.r_[ACTION_POS[h], ACTION_ROT[h]]
-        for b in np.flatnonzero(returning_hands):
+    hand_blocks = (TOKEN_E_T_LH, TOKEN_E_T_RH)
+    for h, block in enumerate(hand_blocks):
+        chosen = (
+            ict_mask[:, h]
+            & (ict[:, h, TOKEN_GRASP.start] < 0.5)
+            & action_mask[:, 0, ACTION_GRASP[h]]
+        )
+        chosen &= rng.random(B) < cfg.recovery_p
+        for b in np.flatnonzero(chosen):
             delta = rng.standard_normal(3) * cfg.recovery_sigma_m
-            _move_hand_token(ict, ict_mask, b, h, delta)
+            R = matrix_from_rot6d(ict[b, :, 4:10])  # (E, 3, 3): each entity's REF rotation
+            ict[b, h, 1:4] += delta / TOKEN_TRANSLATION_SCALE_M
+            others = ict_mask[b] & (np.arange(len(ict_mask[b])) != h)
+            moved = np.einsum("eji,j->ei", R, delta) / TOKEN_TRANSLATION_SCALE_M
+            ict[b, others, block.start : block.start + 3] += moved[others]
+            if ict_mask[b, 1 - h]:
+                other_block = hand_blocks[1 - h]
+                ict[b, h, other_block.start : other_block.start + 3] -= moved[h]
             k_r = math.ceil(float(np.linalg.norm(delta)) / step_m)
             source = np.maximum(k - k_r, 0)
+            dims = np.r_[ACTION_POS[h], ACTION_ROT[h]]
             action[b][:, dims] = action[b][source][:, dims]
             action_mask[b][:, dims] = action_mask[b][source][:, dims]
             action_mask[b, :, ACTION_GRASP[h]] = False
             returning = k < k_r
             action[b, returning, ACTION_POS[h]] += delta * (1 - k[returning, None] / max(k_r, 1))
-        for b in np.flatnonzero(offset_hands):
-            delta = rng.standard_normal(3) * cfg.grip_offset_sigma_m
-            _move_hand_token(ict, ict_mask, b, h, delta)
-            action[b, :, ACTION_POS[h]] += delta
 
 
 # --- batches ----------------------------------------------------------------------------------
