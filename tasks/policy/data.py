@@ -54,6 +54,7 @@ ANCHOR_KEYPOINT = 2  # keypoints_2d order: left gripper, right gripper, anchor o
 POS_DIMS = np.r_[ACTION_POS[0], ACTION_POS[1]]  # (6,) position dims of the 20-D action
 ROT_DIMS = np.r_[ACTION_ROT[0], ACTION_ROT[1]]  # (12,)
 GRASP_DIMS = np.array(ACTION_GRASP)  # (2,)
+HAND_POSE_DIMS = tuple(np.r_[ACTION_POS[h], ACTION_ROT[h]] for h in range(2))  # (9,) per hand
 _STD_FLOOR_M = 1e-3  # a constant feature must not blow up the normalisation
 # Per-step offsets: the first steps' spread is the hand-token state noise (2 mm, AugmentConfig),
 # which the network cannot predict; standardised by less, it would dominate the loss.
@@ -421,7 +422,7 @@ def shift_ref(
     poses = ict[..., 1:10]
     _move_poses(R, t, poses, TOKEN_TRANSLATION_SCALE_M)
     ict[..., 1:10] = np.where(ict_mask[..., None], poses, 0.0)
-    for dims in (np.r_[ACTION_POS[h], ACTION_ROT[h]] for h in range(2)):
+    for dims in HAND_POSE_DIMS:
         hand = action[..., dims]
         _move_poses(R, t, hand)
         action[..., dims] = np.where(action_mask[..., dims], hand, 0.0)
@@ -453,8 +454,10 @@ def recover_hands(
     B, K = action.shape[:2]
     step_m = cfg.recovery_speed_mps / POLICY_FPS
     k = np.arange(K)
+    entities = np.arange(ict.shape[1])
     hand_blocks = (TOKEN_E_T_LH, TOKEN_E_T_RH)
     for h, block in enumerate(hand_blocks):
+        dims = HAND_POSE_DIMS[h]
         chosen = (
             ict_mask[:, h]
             & (ict[:, h, TOKEN_GRASP.start] < 0.5)
@@ -465,7 +468,7 @@ def recover_hands(
             delta = rng.standard_normal(3) * cfg.recovery_sigma_m
             R = matrix_from_rot6d(ict[b, :, 4:10])  # (E, 3, 3): each entity's REF rotation
             ict[b, h, 1:4] += delta / TOKEN_TRANSLATION_SCALE_M
-            others = ict_mask[b] & (np.arange(len(ict_mask[b])) != h)
+            others = ict_mask[b] & (entities != h)
             moved = np.einsum("eji,j->ei", R, delta) / TOKEN_TRANSLATION_SCALE_M
             ict[b, others, block.start : block.start + 3] += moved[others]
             if ict_mask[b, 1 - h]:
@@ -473,7 +476,6 @@ def recover_hands(
                 ict[b, h, other_block.start : other_block.start + 3] -= moved[h]
             k_r = math.ceil(float(np.linalg.norm(delta)) / step_m)
             source = np.maximum(k - k_r, 0)
-            dims = np.r_[ACTION_POS[h], ACTION_ROT[h]]
             action[b][:, dims] = action[b][source][:, dims]
             action_mask[b][:, dims] = action_mask[b][source][:, dims]
             action_mask[b, :, ACTION_GRASP[h]] = False
