@@ -14,7 +14,7 @@ from tasks.policy.flow_matching import (
     sample_chunk,
     training_loss,
 )
-from tasks.policy.model import FourierFeatures, PolicyModel
+from tasks.policy.model import PolicyModel
 
 TINY = {"layers": 1, "heads": 2, "width": 32, "dropout": 0.0, "encoder_layers": 1}
 
@@ -62,16 +62,6 @@ def test_every_head_and_ablation_switch_runs_and_masks(batch):
         assert torch.isfinite(loss)
         heads = {"om", "trace", "lc"} & parts.keys()
         assert heads == (set() if "object_motion" in switches else {"om", "trace", "lc"})
-
-
-def test_fourier_features_keep_the_value_and_add_its_bands():
-    x = torch.tensor([[0.25, -0.5]])
-    features = FourierFeatures(bands=2)(x)
-    angle = torch.pi * torch.tensor([0.25, 0.5, -0.5, -1.0])  # each value times 1, then 2
-    torch.testing.assert_close(features, torch.cat([x[0], angle.sin(), angle.cos()])[None])
-    assert FourierFeatures(bands=0)(x) is x
-    model = PolicyModel(ModelConfig(**TINY, patch_size=40, ict_fourier_bands=3))
-    assert model.ict_proj.in_features == 29 * 7
 
 
 def test_region_attention_sigma_is_learned(batch):

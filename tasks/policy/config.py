@@ -32,10 +32,6 @@ class ModelConfig(_Strict):
     # names a shared context encoder without its depth; 2 is our choice.
     encoder_layers: int = Field(2, ge=0)
     patch_size: int = Field(16, ge=4)  # 16x16 patches on 240x320 (appendix I)
-    # ICT tokens enter through a linear projection (appendix F.1) when 0; with n > 0 each token
-    # value x is first joined by sin and cos of pi 2^k x, k < n (Fourier features, ours): a
-    # linear map of metres reads positions coarsely, and the grasp point is a position.
-    ict_fourier_bands: int = Field(0, ge=0, le=12)
     # True: chunk positions as offsets from the current hand position (tasks/policy/data.
     # Normalizer); False: absolute REF positions. The paper leaves the parameterisation open.
     # Absolute is our default: with offsets, a cpu-small policy closed wherever along the bread

@@ -67,20 +67,6 @@ def sinusoidal_time(t: Tensor, width: int) -> Tensor:
     return torch.cat([angle.sin(), angle.cos()], dim=1)
 
 
-class FourierFeatures(nn.Module):
-    """(..., C) -> (..., C (1 + 2 n)): x, then sin and cos of pi 2^k x for k < n."""
-
-    def __init__(self, bands: int) -> None:
-        super().__init__()
-        self.register_buffer("freq", math.pi * 2.0 ** torch.arange(bands), persistent=False)
-
-    def forward(self, x: Tensor) -> Tensor:
-        if not len(self.freq):
-            return x
-        angle = (x[..., None] * self.freq).flatten(-2)
-        return torch.cat([x, angle.sin(), angle.cos()], dim=-1)
-
-
 class Attention(nn.Module):
     def __init__(self, width: int, heads: int, dropout: float) -> None:
         super().__init__()
@@ -168,8 +154,7 @@ class PolicyModel(nn.Module):
         self.cfg, self.horizon = cfg, horizon
         D = cfg.width
         self.null_token = nn.Parameter(torch.zeros(1, 1, D))
-        self.ict_features = FourierFeatures(cfg.ict_fourier_bands)
-        self.ict_proj = nn.Linear(TOKEN_DIM * (1 + 2 * cfg.ict_fourier_bands), D)
+        self.ict_proj = nn.Linear(TOKEN_DIM, D)
         self.stream = nn.Parameter(torch.zeros(3, D))  # null, ICT, image stream embeddings
         P = cfg.patch_size
         rows, cols = POLICY_IMAGE_HEIGHT // P, POLICY_IMAGE_WIDTH // P
@@ -209,7 +194,7 @@ class PolicyModel(nn.Module):
         valid = [torch.ones(B, 1, dtype=torch.bool, device=device)]
         spotlight = [torch.zeros(B, 1, device=device)]
         if self.cfg.use_ict:
-            tokens.append(self.ict_proj(self.ict_features(obs["ict"])) + self.stream[1])
+            tokens.append(self.ict_proj(obs["ict"]) + self.stream[1])
             valid.append(obs["ict_mask"])
             spotlight.append(torch.zeros(obs["ict_mask"].shape, device=device))
         if self.cfg.use_image:
