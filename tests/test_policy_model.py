@@ -9,7 +9,6 @@ import torch
 from tasks.policy.config import AugmentConfig, LossConfig, ModelConfig
 from tasks.policy.data import Normalizer, load_policy_data, make_batch
 from tasks.policy.flow_matching import (
-    close_emphasis,
     dimension_weights,
     flow_matching_loss,
     sample_chunk,
@@ -63,19 +62,6 @@ def test_every_head_and_ablation_switch_runs_and_masks(batch):
         assert torch.isfinite(loss)
         heads = {"om", "trace", "lc"} & parts.keys()
         assert heads == (set() if "object_motion" in switches else {"om", "trace", "lc"})
-
-
-def test_close_emphasis_weights_the_positions_around_a_planned_close():
-    action = torch.zeros(3, 10, 20)
-    action[0, 4:, 9] = 1.0  # sample 0: the left hand closes at step 4
-    action[1, :, 19] = 1.0  # sample 1: the right hand is closed throughout
-    action[2, 6:, 19] = 1.0  # sample 2: the right hand closes at step 6, its grasp unsupervised
-    mask = torch.ones_like(action, dtype=torch.bool)
-    mask[2, :, 19] = False
-    w = close_emphasis(action, mask, LossConfig(w_close=2.0, close_window=1))
-    expected = torch.ones_like(action)
-    expected[0, 3:6, 0:3] = 3.0
-    torch.testing.assert_close(w, expected)
 
 
 def test_region_attention_sigma_is_learned(batch):

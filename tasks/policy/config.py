@@ -54,11 +54,6 @@ class LossConfig(_Strict):
     w_pos: float = 5.0
     w_rot: float = 1.0
     w_grasp: float = 10.0
-    # Close emphasis (ours): the position terms of a hand's steps within `close_window` of its
-    # chunk's close (the first closed step of a chunk that starts open) weigh 1 + `w_close`
-    # times as much. Where the robot closes is where the plan puts that step.
-    w_close: float = Field(0.0, ge=0.0)
-    close_window: int = Field(3, ge=0)
     om_pos: float = 2.5  # lambda_OM = 0.5 w_p on position ...
     om_rot: float = 0.5  # ... and 0.5 w_r on rotation
     trace_2d: float = 20.0  # lambda_2D

@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from schemas.constants import ACTION_DIM, ACTION_POS
+from schemas.constants import ACTION_DIM
 from tasks.policy.config import LossConfig
 from tasks.policy.data import GRASP_DIMS, POS_DIMS, ROT_DIMS
 from tasks.policy.model import Context, PolicyModel
@@ -22,23 +22,6 @@ def dimension_weights(cfg: LossConfig) -> Tensor:
     w = torch.empty(ACTION_DIM)
     w[POS_DIMS], w[ROT_DIMS], w[GRASP_DIMS] = cfg.w_pos, cfg.w_rot, cfg.w_grasp
     return w
-
-
-def close_emphasis(action: Tensor, mask: Tensor, cfg: LossConfig) -> Tensor:
-    """(B, K, 20): 1 + w_close on the position dims of a hand within `close_window` steps of
-    its chunk's close, 1 elsewhere (LossConfig). A chunk whose grasp is not supervised (a
-    recovery label, tasks/policy/data.py) has no close to emphasise."""
-    closed = action[..., GRASP_DIMS] > 0.5  # (B, K, 2)
-    supervised = mask[..., GRASP_DIMS].all(dim=1)  # (B, 2)
-    closes = supervised & ~closed[:, 0] & closed.any(dim=1)
-    first = closed.float().argmax(dim=1)  # (B, 2) the first closed step
-    steps = torch.arange(action.shape[1], device=action.device)
-    near = (steps[None, :, None] - first[:, None]).abs() <= cfg.close_window
-    near &= closes[:, None]  # (B, K, 2)
-    emphasis = torch.ones_like(action)
-    for hand, dims in enumerate(ACTION_POS):
-        emphasis[..., dims] += cfg.w_close * near[..., hand, None]
-    return emphasis
 
 
 def masked_mse(pred: Tensor, target: Tensor, mask: Tensor, weights: Tensor | None = None) -> Tensor:
@@ -66,8 +49,6 @@ def training_loss(
     """Eq. total_loss: flow matching plus the enabled auxiliary objectives, each masked."""
     ctx = model.encode_context(batch)
     weights = dimension_weights(cfg).to(batch["action"].device)
-    if cfg.w_close > 0:
-        weights = weights * close_emphasis(batch["action"], batch["action_mask"], cfg)
     fm = flow_matching_loss(model, ctx, batch["action"], batch["action_mask"], weights)
     parts = {"fm": fm}
     aux = model.auxiliary(ctx)
