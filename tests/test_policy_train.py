@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file
 
-from tasks.policy.checkpoint import CHECKPOINT
+from tasks.policy.checkpoint import CHECKPOINT, STATE
 from tasks.policy.config import resolve_config
 from tasks.policy.data import decode_jpeg, load_policy_data
 from tasks.policy.inference import Observation, Policy
@@ -123,3 +124,16 @@ def test_observation_with_a_wrong_shape_is_one_clear_error(uninterrupted):
     )
     with pytest.raises(HumanEgoError, match=r"image: expected shape \(240, 320, 3\)"):
         policy.plan(bad)
+
+
+def test_checkpoint_with_an_unknown_config_field_is_one_clear_error(uninterrupted, tmp_path):
+    """A checkpoint from another code version names the file and the field, not a traceback."""
+    from schemas.errors import HumanEgoError
+
+    folder = tmp_path / CHECKPOINT
+    shutil.copytree(uninterrupted.run_dir / CHECKPOINT, folder)
+    state = json.loads((folder / STATE).read_text())
+    state["config"]["loss"]["w_close"] = 16.0
+    (folder / STATE).write_text(json.dumps(state))
+    with pytest.raises(HumanEgoError, match=r"state\.json: config\.loss\.w_close: Extra inputs"):
+        Policy.load(tmp_path)

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from pydantic import ValidationError
 
 from schemas.constants import (
     ACTION_DIM,
@@ -32,7 +33,7 @@ from schemas.constants import (
 )
 from schemas.errors import HumanEgoError
 from schemas.geometry import matrix_from_rot6d
-from tasks.policy.checkpoint import checkpoint_dir, load_weights, read_state
+from tasks.policy.checkpoint import STATE, checkpoint_dir, load_weights, read_state
 from tasks.policy.config import PolicyConfig
 from tasks.policy.data import Normalizer, hand_positions
 from tasks.policy.flow_matching import sample_chunk
@@ -91,7 +92,15 @@ class Policy:
         module docstring."""
         folder = checkpoint_dir(Path(path))
         state = read_state(folder)
-        config = PolicyConfig.model_validate(state["config"])
+        try:
+            config = PolicyConfig.model_validate(state["config"])
+        except ValidationError as error:
+            first = error.errors()[0]
+            field = ".".join(str(part) for part in first["loc"])
+            raise HumanEgoError(
+                f"{folder / STATE}: config.{field}: {first['msg']} (a checkpoint written by"
+                " another version of the code?)"
+            ) from None
         model = PolicyModel(config.model)
         model.load_state_dict(load_weights(folder, "ema"))
         norm = Normalizer.from_json(state["normalizer"])
