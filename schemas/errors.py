@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from pydantic import ValidationError
+
 
 class HumanEgoError(Exception):
     """Base class: bad input or a failed precondition, never a bug."""
@@ -29,3 +31,11 @@ class NotFoundError(HumanEgoError):
 
 class StageError(HumanEgoError):
     """A stage cannot produce its artefact for this input; the flow reports it and goes on."""
+
+
+def first_validation_error(error: ValidationError) -> tuple[str, str, object]:
+    """The first of pydantic's errors as (dotted field, message, input): what a one-line
+    HumanEgoError names, instead of pydantic's multi-line dump. The field is "" for the whole
+    value."""
+    first = error.errors()[0]
+    return ".".join(str(part) for part in first["loc"]), first["msg"], first.get("input")

@@ -20,7 +20,7 @@ from pydantic_settings import (
     TomlConfigSettingsSource,
 )
 
-from schemas.errors import HumanEgoError
+from schemas.errors import HumanEgoError, first_validation_error
 from storage.location import Location, check_data_dir, is_url, store_location
 
 
@@ -129,11 +129,9 @@ def load_settings(settings_cls: type[S]) -> S:
     try:
         return settings_cls()
     except ValidationError as error:
-        first = error.errors()[0]
-        name = ".".join(str(part) for part in first["loc"])
+        name, message, value = first_validation_error(error)
         raise HumanEgoError(
-            f"HUMANEGO_{name.upper()} (or {name} in the config file): {first['msg']}, "
-            f"got {first.get('input')!r}"
+            f"HUMANEGO_{name.upper()} (or {name} in the config file): {message}, got {value!r}"
         ) from None
 
 

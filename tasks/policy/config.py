@@ -13,7 +13,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from schemas.errors import HumanEgoError
+from schemas.errors import HumanEgoError, first_validation_error
 
 
 class _Strict(BaseModel):
@@ -213,8 +213,8 @@ def apply_overrides(config: PolicyConfig, overrides: list[str]) -> PolicyConfig:
         try:
             PolicyConfig.model_validate(data)
         except ValidationError as error:
-            first = error.errors()[0]
-            raise HumanEgoError(f"--set {item}: {first['msg']}") from None
+            _, message, _ = first_validation_error(error)
+            raise HumanEgoError(f"--set {item}: {message}") from None
     return PolicyConfig.model_validate(data)
 
 

@@ -31,7 +31,7 @@ from schemas.constants import (
     POLICY_IMAGE_WIDTH,
     TOKEN_DIM,
 )
-from schemas.errors import HumanEgoError
+from schemas.errors import HumanEgoError, first_validation_error
 from schemas.geometry import matrix_from_rot6d
 from tasks.policy.checkpoint import STATE, checkpoint_dir, load_weights, read_state
 from tasks.policy.config import PolicyConfig
@@ -95,11 +95,10 @@ class Policy:
         try:
             config = PolicyConfig.model_validate(state["config"])
         except ValidationError as error:
-            first = error.errors()[0]
-            field = ".".join(str(part) for part in first["loc"])
+            field, message, _ = first_validation_error(error)
             raise HumanEgoError(
-                f"{folder / STATE}: config.{field}: {first['msg']} (a checkpoint written by"
-                " another version of the code?)"
+                f"{folder / STATE}: config.{field}: {message} (a checkpoint written by another"
+                " version of the code?)"
             ) from None
         model = PolicyModel(config.model)
         model.load_state_dict(load_weights(folder, "ema"))

@@ -18,7 +18,7 @@ import numpy as np
 from projectaria_tools.core import calibration
 from pydantic import BaseModel, PositiveFloat, PositiveInt, ValidationError
 
-from schemas.errors import InvalidRecordingError
+from schemas.errors import InvalidRecordingError, first_validation_error
 from schemas.recording import Frame, RecordingMetadata
 from tasks.recordings.aria import rgb_camera_calibration
 from tasks.recordings.base import MpsBackedRecording
@@ -52,10 +52,9 @@ def _read_info(path: Path) -> FramesRecordingInfo:
         raise InvalidRecordingError(
             path, "file", "present (the upload does not contain it)"
         ) from None
-    except ValidationError as e:
-        error = e.errors()[0]
-        field = ".".join(str(p) for p in error["loc"]) or "contents"
-        raise InvalidRecordingError(path, field, error["msg"]) from None
+    except ValidationError as error:
+        field, message, _ = first_validation_error(error)
+        raise InvalidRecordingError(path, field or "contents", message) from None
 
 
 def _read_timestamps(path: Path) -> np.ndarray:
