@@ -456,6 +456,8 @@ def recover_hands(
     k = np.arange(K)
     entities = np.arange(ict.shape[1])
     hand_blocks = (TOKEN_E_T_LH, TOKEN_E_T_RH)
+    # Each entity's REF rotation (B, E, 3, 3), once: the moves below change translations only.
+    R = matrix_from_rot6d(ict[..., 4:10])
     for h, block in enumerate(hand_blocks):
         dims = HAND_POSE_DIMS[h]
         chosen = (
@@ -466,10 +468,9 @@ def recover_hands(
         chosen &= rng.random(B) < cfg.recovery_p
         for b in np.flatnonzero(chosen):
             delta = rng.standard_normal(3) * cfg.recovery_sigma_m
-            R = matrix_from_rot6d(ict[b, :, 4:10])  # (E, 3, 3): each entity's REF rotation
             ict[b, h, 1:4] += delta / TOKEN_TRANSLATION_SCALE_M
             others = ict_mask[b] & (entities != h)
-            moved = np.einsum("eji,j->ei", R, delta) / TOKEN_TRANSLATION_SCALE_M
+            moved = np.einsum("eji,j->ei", R[b], delta) / TOKEN_TRANSLATION_SCALE_M
             ict[b, others, block.start : block.start + 3] += moved[others]
             if ict_mask[b, 1 - h]:
                 other_block = hand_blocks[1 - h]
