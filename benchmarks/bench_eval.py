@@ -47,7 +47,7 @@ def _cpu_small_agent():
         hand_pos_std=np.full((2, 3), 0.1, np.float32),
         anchor_pos_mean=np.zeros(3, np.float32),
         anchor_pos_std=np.full(3, 0.1, np.float32),
-        origin=config.model.positions,
+        relative=config.model.relative_positions,
     )
     return TrainedAgent(Policy(PolicyModel(config.model), config, norm, torch.device("cpu")))
 

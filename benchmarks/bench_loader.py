@@ -22,7 +22,7 @@ def loader_samples_per_s(
     from tasks.policy.data import EpochBatches, Normalizer, load_policy_data, make_loader
 
     data = load_policy_data(dataset)
-    norm = Normalizer.for_data(data, resolve_config("cpu-small").model.positions)
+    norm = Normalizer.for_data(data, resolve_config("cpu-small").model.relative_positions)
     cfg = AugmentConfig(enabled=augment)
     frames = data.frames("train")
     count, start, cpu_start = 0, None, None

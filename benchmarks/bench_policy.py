@@ -81,7 +81,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         dataset = write_synthetic_dataset(Path(tmp), episodes=4, length=120, val_episodes=1)
         data = load_policy_data(dataset)
-        norm = Normalizer.for_data(data, resolve_config("cpu-small").model.positions)
+        norm = Normalizer.for_data(data, resolve_config("cpu-small").model.relative_positions)
         frames = data.frames("train")[:32]
         raw = make_batch(data, norm, frames, np.random.default_rng(0), AugmentConfig())
         batch = {k: torch.from_numpy(v) for k, v in raw.items()}

@@ -37,21 +37,21 @@ def data(small_dataset):
 
 @pytest.fixture(scope="module")
 def norm(data):
-    return Normalizer.for_data(data, "hand")
+    return Normalizer.for_data(data, relative=True)
 
 
 def test_chunks_are_the_next_k_frames_and_masked_past_the_episode_end(data, norm):
     end = int(data.episode_end[0])  # first episode: rows [0, end)
     frames = np.array([0, end - 10, end - 1])
     batch = make_batch(data, norm, frames, None, AugmentConfig())
-    expected = norm.normalise_actions(data.action[0:CHUNK_SIZE], norm.origins(data.ict[0]))
+    expected = norm.normalise_actions(data.action[0:CHUNK_SIZE], hand_positions(data.ict[0]))
     np.testing.assert_allclose(batch["action"][0], expected, atol=1e-6)
     valid_steps = batch["action_mask"].any(-1)  # (B, K)
     assert valid_steps[0].all()
     assert valid_steps[1, :10].all() and not valid_steps[1, 10:].any()
     assert valid_steps[2, :1].all() and not valid_steps[2, 1:].any()
     # Past the end, targets never leak frames of the next episode.
-    decoded = norm.denormalise_actions(batch["action"][1], batch["origin"][1])
+    decoded = norm.denormalise_actions(batch["action"][1], batch["hand_pos"][1])
     np.testing.assert_allclose(decoded[9], data.action[end - 1], atol=1e-5)
     assert not batch["object_motion_mask"][1, 10:].any()
     assert not batch["trace_2d_mask"][1, 10:].any()
@@ -68,25 +68,25 @@ def test_absent_left_hand_is_masked_and_only_positions_are_normalised(data, norm
     offset = (
         batch["action"][0][:, POS_DIMS[3:]] * norm.hand_pos_std[:, 1] + norm.hand_pos_mean[:, 1]
     )
-    np.testing.assert_allclose(offset + batch["origin"][0, 1], raw[:, 10:13], atol=1e-5)
+    np.testing.assert_allclose(offset + batch["hand_pos"][0, 1], raw[:, 10:13], atol=1e-5)
     np.testing.assert_allclose(offset[0], 0.0, atol=1e-5)  # the chunk starts at the hand
 
 
-def test_every_position_origin_decodes_to_the_same_ref_positions(data):
+def test_relative_and_absolute_normalisers_decode_to_the_same_ref_positions(data):
     frames = np.array([3, 40, 200])
-    for origin in ("ref", "hand", "anchor"):
-        norm = Normalizer.for_data(data, origin)
+    for relative in (True, False):
+        norm = Normalizer.for_data(data, relative)
         batch = make_batch(data, norm, frames, None, AugmentConfig())
-        decoded = norm.denormalise_actions(batch["action"], batch["origin"])
+        decoded = norm.denormalise_actions(batch["action"], batch["hand_pos"])
         np.testing.assert_allclose(decoded[:, 0], data.action[frames], atol=1e-5)
-    # Anchor offsets start from the anchor token's position, for both hands.
-    anchor = data.ict[frames, 2, 1:4] * 0.5
-    np.testing.assert_allclose(batch["origin"], np.stack([anchor, anchor], 1), atol=1e-6)
-    # Offsets are standardised per chunk step over the training frames: about unit spread at
-    # the last step, where the hand has moved centimetres; exactly zero at step 0 of hand
-    # offsets.
+    # Relative offsets are standardised per chunk step over the training frames: about unit
+    # spread at the last step, where the hand has moved centimetres; exactly zero at step 0.
     rel = make_batch(
-        data, Normalizer.for_data(data, "hand"), data.frames("train")[::7], None, AugmentConfig()
+        data,
+        Normalizer.for_data(data, relative=True),
+        data.frames("train")[::7],
+        None,
+        AugmentConfig(),
     )
     whole = rel["action_mask"][..., POS_DIMS[3:]].all((-1, -2))  # chunks inside the episode
     right = rel["action"][whole][..., POS_DIMS[3:]]  # (B, K, 3)
@@ -132,8 +132,7 @@ def test_ref_shift_moves_every_ref_pose_together_and_keeps_the_hand_object_block
     np.testing.assert_allclose(still["ict"], plain["ict"], atol=1e-6)
     np.testing.assert_allclose(moved["ict"][..., 10:], plain["ict"][..., 10:], atol=1e-6)
     mask = plain["ict_mask"]
-    shift = np.linalg.norm(hand_positions(moved["ict"]) - hand_positions(plain["ict"]), axis=-1)
-    shift = shift[mask[:, :2]]
+    shift = np.linalg.norm(moved["hand_pos"] - plain["hand_pos"], axis=-1)[mask[:, :2]]
     assert 0.01 < shift.mean() < 0.2  # up to 10 cm along each axis
 
     # Entity-to-entity geometry is unchanged: REF distances between the tokens' positions.
@@ -148,8 +147,8 @@ def test_ref_shift_moves_every_ref_pose_together_and_keeps_the_hand_object_block
 
     # The chunk moves with the hand: each step's offset from the hand keeps its length.
     def offset_lengths(batch):
-        ref = norm.denormalise_actions(batch["action"], batch["origin"])[..., POS_DIMS]
-        offsets = ref.reshape(*ref.shape[:-1], 2, 3) - hand_positions(batch["ict"])[:, None]
+        ref = norm.denormalise_actions(batch["action"], batch["hand_pos"])[..., POS_DIMS]
+        offsets = ref.reshape(*ref.shape[:-1], 2, 3) - batch["hand_pos"][:, None]
         return np.linalg.norm(offsets, axis=-1)
 
     present = plain["action_mask"][..., POS_DIMS].reshape(*plain["action_mask"].shape[:-1], 2, 3)
@@ -164,9 +163,7 @@ def test_recovery_moves_an_open_hand_consistently_and_returns_it_to_the_demonstr
     frames = data.frames("train")[::7][:64]
     plain = make_batch(data, norm, frames, None, cfg)
     rec = make_batch(data, norm, frames, np.random.default_rng(5), cfg)
-    delta = (
-        hand_positions(rec["ict"])[:, 1] - hand_positions(plain["ict"])[:, 1]
-    )  # serve_bread: the right hand
+    delta = rec["hand_pos"][:, 1] - plain["hand_pos"][:, 1]  # serve_bread: the right hand
     moved = np.linalg.norm(delta, axis=-1) > 1e-9
     open_hand = plain["ict"][:, 1, 28] < 0.5
     np.testing.assert_array_equal(moved, open_hand & plain["ict_mask"][:, 1])
@@ -183,7 +180,7 @@ def test_recovery_moves_an_open_hand_consistently_and_returns_it_to_the_demonstr
 
     # The chunk starts at the moved hand, then replays the demonstration from where it was,
     # delayed by the return at 0.1 m/s; its grasp is not supervised.
-    ref = lambda b: norm.denormalise_actions(b["action"], b["origin"])[..., 10:13]  # noqa: E731
+    ref = lambda b: norm.denormalise_actions(b["action"], b["hand_pos"])[..., 10:13]  # noqa: E731
     rec_pos, plain_pos = ref(rec), ref(plain)
     for b in np.flatnonzero(moved):
         k_r = int(np.ceil(np.linalg.norm(delta[b]) / (0.1 / 30)))
@@ -198,7 +195,7 @@ def test_recovery_moves_an_open_hand_consistently_and_returns_it_to_the_demonstr
 
 
 def test_state_noise_leaves_the_blocks_of_an_absent_hand_zero(data):
-    norm = Normalizer.for_data(data, "hand")
+    norm = Normalizer.for_data(data, relative=True)
     noisy = AugmentConfig(state_noise_pos=0.01, state_noise_rot=0.05, state_noise_grasp=0.1)
     batch = make_batch(data, norm, data.frames("train")[:64], np.random.default_rng(0), noisy)
     assert not batch["ict_mask"][:, 0].any()  # serve_bread: the left hand is absent

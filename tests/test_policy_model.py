@@ -30,7 +30,7 @@ def _one_thread():
 @pytest.fixture(scope="module")
 def batch(small_dataset):
     data = load_policy_data(small_dataset)
-    norm = Normalizer.for_data(data, "hand")
+    norm = Normalizer.for_data(data, relative=True)
     frames = np.array([3, 40, 100, 170, 300])
     raw = make_batch(data, norm, frames, np.random.default_rng(0), AugmentConfig())
     return {k: torch.from_numpy(v) for k, v in raw.items()}

@@ -9,7 +9,7 @@
 from __future__ import annotations
 
 import json
-from typing import Any, Literal
+from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -32,14 +32,13 @@ class ModelConfig(_Strict):
     # names a shared context encoder without its depth; 2 is our choice.
     encoder_layers: int = Field(2, ge=0)
     patch_size: int = Field(16, ge=4)  # 16x16 patches on 240x320 (appendix I)
-    # Where chunk positions are taken from (tasks/policy/data.py Normalizer): "ref", absolute
-    # REF positions; "hand", offsets from the current hand position; "anchor", offsets from the
-    # anchor object's position. The paper leaves the parameterisation open.
-    # "ref" is our default: with hand offsets, a cpu-small policy closed wherever along the
-    # bread its arm started (close-vs-start slope 0.6-1.1, where the demonstrations give 0.26)
-    # and served 20 of 40 simulated trials; with absolute positions the grasp point is nearly
-    # the object token's position, and the same 2000-step training served 30 of 40.
-    positions: Literal["ref", "hand", "anchor"] = "ref"
+    # True: chunk positions as offsets from the current hand position (tasks/policy/data.
+    # Normalizer); False: absolute REF positions. The paper leaves the parameterisation open.
+    # Absolute is our default: with offsets, a cpu-small policy closed wherever along the bread
+    # its arm started (close-vs-start slope 0.6-1.1, where the demonstrations give 0.26) and
+    # served 20 of 40 simulated trials; with absolute positions the grasp point is nearly the
+    # object token's position, and the same 2000-step training served 30 of 40.
+    relative_positions: bool = False
     use_image: bool = True  # ablation switches (section 4.4)
     use_ict: bool = True
     region_attention: bool = True  # eq. region_attention, appendix F.1 "Additional tricks"

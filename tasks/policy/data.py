@@ -7,10 +7,10 @@ masks at episode ends. Workers (torch DataLoader, fork) decode and augment whole
 OpenCV on uint8 images. A batch's randomness comes from (run seed, epoch, batch index) only,
 so every epoch sees fresh augmentations and a resumed run sees the same batches.
 
-Normalisation: action positions are taken from an origin (`Normalizer.origin`): REF's own
-(absolute positions, standardised by the dataset's mean/std from stats.json), the current hand
-position or the anchor object's position (each its token's REF translation, as the policy sees
-it; offsets standardised per chunk step by their mean/std over the training frames).
+Normalisation: action positions are absolute REF positions standardised by the dataset's
+mean/std (stats.json), the policy's default; or, with `relative=True`, offsets from the current
+hand position (the hand token's REF translation, as the policy sees it), standardised by the
+offsets' mean/std over the training frames.
 The anchor position by its stats.json mean/std. 6D rotations, grasp, ICT tokens (translations
 already divided by 0.5 m) and 2D keypoints (already in [0, 1]) are kept as they are.
 """
@@ -20,7 +20,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 import cv2
 import numpy as np
@@ -62,50 +61,36 @@ _STD_FLOOR_M = 1e-3  # a constant feature must not blow up the normalisation
 _STEP_STD_FLOOR_M = 0.01
 
 
-PositionOrigin = Literal["ref", "hand", "anchor"]
-ANCHOR_ENTITY = 2  # tokens: hands first, then the anchor (schemas.constants.MAX_ENTITIES)
-
-
 def hand_positions(ict: np.ndarray) -> np.ndarray:
     """(..., E, 29) ICT tokens -> (..., 2, 3) current left/right hand positions in REF metres."""
     return ict[..., :2, 1:4] * TOKEN_TRANSLATION_SCALE_M
-
-
-def position_origins(ict: np.ndarray, origin: PositionOrigin) -> np.ndarray:
-    """(..., E, 29) ICT tokens -> (..., 2, 3) the REF point each hand's chunk positions are
-    taken from: 0, the hand's own position, or the anchor object's position (for both hands)."""
-    if origin == "hand":
-        return hand_positions(ict)
-    if origin == "anchor":
-        anchor = ict[..., ANCHOR_ENTITY, None, 1:4] * TOKEN_TRANSLATION_SCALE_M
-        return np.repeat(anchor, 2, axis=-2)
-    return np.zeros((*ict.shape[:-2], 2, 3), np.float32)
 
 
 @dataclass(frozen=True)
 class Normalizer:
     """Position normalisation of actions (per hand) and of the anchor object's pose.
 
-    `origin` (`ModelConfig.positions` says which is the default and why; the paper states
-    camera-frame targets without their parameterisation): with "hand" or "anchor" a chunk's
-    positions are offsets from the current hand's or the anchor's token position, so the
-    network need not copy an absolute position through attention.
-    Offsets are standardised per chunk step: one spread for all 50 steps (the far steps'
-    several centimetres) left 12.7 mm of sampling error at step 0 of hand offsets, where the
-    true offset is zero. Decoded targets are always absolute REF positions.
+    Relative (`relative=True`; the policy's default is absolute, `ModelConfig.relative_positions`
+    says why; the paper states camera-frame targets without their parameterisation): a chunk's
+    positions are offsets from the current hand position, so the network need not copy the
+    hand's absolute position through attention, and an error in the first steps of a chunk no
+    longer scales with how far the hand is from the dataset mean.
+    The offsets are standardised per chunk step: one spread for all 50 steps (the far steps'
+    several centimetres) left 12.7 mm of sampling error at step 0, where the true offset is
+    zero. Decoded targets are still absolute REF positions.
     """
 
-    # Metres, REF: (K, 2, 3) per chunk step of the offsets, or (2, 3) of absolute positions.
+    # Metres, REF: (K, 2, 3) per chunk step of the offsets (relative), or (2, 3) of positions.
     hand_pos_mean: np.ndarray
     hand_pos_std: np.ndarray
     anchor_pos_mean: np.ndarray  # (3,)
     anchor_pos_std: np.ndarray  # (3,)
-    origin: PositionOrigin  # no default: the one place for it is ModelConfig.positions
+    relative: bool  # no default: the one place for it is ModelConfig.relative_positions
 
     @classmethod
-    def for_data(cls, data: PolicyData, origin: PositionOrigin) -> Normalizer:
-        """Anchor statistics from stats.json; hand statistics from stats.json (origin "ref")
-        or from the K-step offsets of the training frames."""
+    def for_data(cls, data: PolicyData, relative: bool) -> Normalizer:
+        """Anchor statistics from stats.json; hand statistics from stats.json (absolute) or
+        from the K-step offsets of the training frames (relative)."""
         stats, file = data.stats, f"dataset {data.dataset_id}: stats.json"
         try:
             action_mean = np.asarray(stats["action"]["mean"], np.float32).ravel()
@@ -117,8 +102,8 @@ class Normalizer:
             raise HumanEgoError(f"{file}: {missing}: missing (mean and std expected)") from None
         if action_mean.shape != (ACTION_DIM,) or object_mean.shape != (MAX_OBJECTS * POSE9,):
             raise HumanEgoError(f"{file}: action/object_poses stats: wrong length")
-        if origin != "ref":
-            hand_mean, hand_std = _offset_stats(data, origin)
+        if relative:
+            hand_mean, hand_std = _offset_stats(data)
             hand_std = np.maximum(hand_std, _STEP_STD_FLOOR_M)
         else:
             hand_mean, hand_std = (
@@ -130,7 +115,7 @@ class Normalizer:
             hand_pos_std=hand_std.reshape(*hand_std.shape[:-1], 2, 3),
             anchor_pos_mean=object_mean[:3],
             anchor_pos_std=np.maximum(object_std[:3], _STD_FLOOR_M),
-            origin=origin,
+            relative=relative,
         )
 
     def to_json(self) -> dict:
@@ -139,18 +124,17 @@ class Normalizer:
 
     @classmethod
     def from_json(cls, data: dict) -> Normalizer:
-        arrays = {k: np.asarray(v, np.float32) for k, v in data.items() if k != "origin"}
-        return cls(**arrays, origin=data["origin"])
+        arrays = {k: np.asarray(v, np.float32) for k, v in data.items() if k != "relative"}
+        return cls(**arrays, relative=bool(data.get("relative", False)))
 
-    def origins(self, ict: np.ndarray) -> np.ndarray:
-        """(..., E, 29) tokens -> (..., 2, 3) the positions each hand's offsets start from."""
-        return position_origins(ict, self.origin).astype(np.float32)
-
-    @staticmethod
-    def _flat(origins: np.ndarray, ndim: int) -> np.ndarray:
-        """(..., 2, 3) origins -> (..., 1, 6), broadcastable to (..., K, 20) actions."""
-        flat = origins.reshape(*origins.shape[:-2], 6)
-        return flat[..., None, :] if ndim > flat.ndim else flat
+    def _origin(self, hands: np.ndarray | None, ndim: int) -> np.ndarray:
+        """(..., 1, 6) positions subtracted before standardising: hands (..., 2, 3) or 0."""
+        if not self.relative:
+            return np.zeros(6, np.float32)
+        if hands is None:
+            raise ValueError("relative normaliser: the current hand positions are needed")
+        origin = hands.reshape(*hands.shape[:-2], 6)
+        return origin[..., None, :] if ndim > origin.ndim else origin
 
     def _hand_stats(self, steps: int) -> tuple[np.ndarray, np.ndarray]:
         """Mean and std broadcastable to (..., steps, 6): the first `steps` per-step rows
@@ -158,31 +142,34 @@ class Normalizer:
         mean, std = self.hand_pos_mean.reshape(-1, 6), self.hand_pos_std.reshape(-1, 6)
         return mean[:steps], std[:steps]
 
-    def normalise_actions(self, action: np.ndarray, origins: np.ndarray) -> np.ndarray:
+    def normalise_actions(self, action: np.ndarray, hands: np.ndarray | None = None) -> np.ndarray:
         """(..., K, 20) REF actions, K from step 0 of a chunk -> positions standardised
-        (offsets from `origins` (..., 2, 3), `origins(ict)`), rotations and grasp unchanged."""
+        (offsets from `hands` (..., 2, 3) when relative), rotations and grasp unchanged."""
         out = action.copy()
+        origin = self._origin(hands, action.ndim)
         mean, std = self._hand_stats(action.shape[-2])
-        out[..., POS_DIMS] = (action[..., POS_DIMS] - self._flat(origins, action.ndim) - mean) / std
+        out[..., POS_DIMS] = (action[..., POS_DIMS] - origin - mean) / std
         return out
 
-    def denormalise_actions(self, action: np.ndarray, origins: np.ndarray) -> np.ndarray:
+    def denormalise_actions(
+        self, action: np.ndarray, hands: np.ndarray | None = None
+    ) -> np.ndarray:
         out = action.copy()
+        origin = self._origin(hands, action.ndim)
         mean, std = self._hand_stats(action.shape[-2])
-        out[..., POS_DIMS] = action[..., POS_DIMS] * std + mean + self._flat(origins, action.ndim)
+        out[..., POS_DIMS] = action[..., POS_DIMS] * std + mean + origin
         return out
 
 
-def _offset_stats(data: PolicyData, origin: PositionOrigin) -> tuple[np.ndarray, np.ndarray]:
-    """(K, 6) mean and std per chunk step of action position minus its origin, over every
-    training frame's chunk (inside its episode, the origin's entity present)."""
+def _offset_stats(data: PolicyData) -> tuple[np.ndarray, np.ndarray]:
+    """(K, 6) mean and std per chunk step of action position minus current hand position,
+    over every training frame's chunk (inside its episode, hand present)."""
     rows = data.frames("train")
     ahead, valid = data.chunk_rows(rows, CHUNK_SIZE)
     positions = data.action[:, POS_DIMS]
-    offsets = positions[ahead] - position_origins(data.ict[rows], origin).reshape(-1, 1, 6)
+    offsets = positions[ahead] - hand_positions(data.ict[rows]).reshape(-1, 1, 6)
     present = data.action_mask[:, POS_DIMS][ahead] & valid[..., None]
-    entities = np.repeat([0, 1], 3) if origin == "hand" else np.full(6, ANCHOR_ENTITY)
-    present &= data.ict_mask[rows][:, None, entities]
+    present &= data.ict_mask[rows][:, None, np.repeat([0, 1], 3)]
     count = np.maximum(present.sum(0), 1)
     mean = (offsets * present).sum(0) / count
     var = (((offsets - mean) ** 2) * present).sum(0) / count
@@ -570,15 +557,15 @@ def make_batch(
         images[i] = image
 
     anchor[..., :3] = (anchor[..., :3] - norm.anchor_pos_mean) / norm.anchor_pos_std
-    origins = norm.origins(ict)  # after state noise: what the model sees
+    hands_now = hand_positions(ict).astype(np.float32)  # after state noise: what the model sees
     return {
         "image": images,
         "ict": ict.astype(np.float32),
         "ict_mask": ict_mask,
         "anchor_uv": kp[:, 0, ANCHOR_KEYPOINT].astype(np.float32),
         "anchor_uv_mask": kp_mask[:, 0, ANCHOR_KEYPOINT],
-        "origin": origins,  # (B, 2, 3) the positions each hand's chunk offsets start from
-        "action": norm.normalise_actions(action, origins).astype(np.float32),
+        "hand_pos": hands_now,  # the origin of relative actions
+        "action": norm.normalise_actions(action, hands_now).astype(np.float32),
         "action_mask": action_mask,
         "object_motion": anchor.astype(np.float32),
         "object_motion_mask": anchor_mask,

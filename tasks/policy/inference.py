@@ -35,7 +35,7 @@ from schemas.errors import HumanEgoError, first_validation_error
 from schemas.geometry import matrix_from_rot6d
 from tasks.policy.checkpoint import STATE, checkpoint_dir, load_weights, read_state
 from tasks.policy.config import PolicyConfig
-from tasks.policy.data import Normalizer
+from tasks.policy.data import Normalizer, hand_positions
 from tasks.policy.flow_matching import sample_chunk
 from tasks.policy.model import Context, PolicyModel
 
@@ -140,10 +140,10 @@ class Policy:
         return self.decode(chunk[0].float().cpu().numpy(), obs)
 
     def decode(self, chunk: np.ndarray, obs: Observation) -> ActionChunk:
-        """(K, 20) normalised chunk planned from `obs` -> REF positions (offsets added to
-        their origins in the observed tokens), rotations, grasp values and flags."""
-        origins = self.norm.origins(np.asarray(obs.ict, np.float32))
-        actions = self.norm.denormalise_actions(chunk, origins).reshape(-1, 2, 10)
+        """(K, 20) normalised chunk planned from `obs` -> REF positions (offsets added to the
+        observed hand positions when relative), rotations, grasp values and flags."""
+        hands = hand_positions(np.asarray(obs.ict, np.float32))
+        actions = self.norm.denormalise_actions(chunk, hands).reshape(-1, 2, 10)
         grasp = np.clip(actions[..., 9], 0.0, 1.0)
         return ActionChunk(
             positions=actions[..., :3].astype(np.float64),

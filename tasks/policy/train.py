@@ -106,8 +106,8 @@ def evaluate_policy(
             ctx = model.encode_context(inputs)
             for prefix, noise in (("", x0), ("plan_", torch.zeros_like(x0))):
                 chunk = sample_chunk(model, ctx, noise, cfg.train.euler_steps).float().cpu()
-                preds[prefix].append(norm.denormalise_actions(chunk.numpy(), batch["origin"]))
-        trues.append(norm.denormalise_actions(batch["action"], batch["origin"]))
+                preds[prefix].append(norm.denormalise_actions(chunk.numpy(), batch["hand_pos"]))
+        trues.append(norm.denormalise_actions(batch["action"], batch["hand_pos"]))
         masks.append(batch["action_mask"])
     true, mask = np.concatenate(trues), np.concatenate(masks)
     out: dict[str, float] = {}
@@ -146,7 +146,7 @@ def train_policy(
     if tc.torch_threads:
         torch.set_num_threads(tc.torch_threads)
     data = load_policy_data(dataset_dir)
-    norm = Normalizer.for_data(data, cfg.model.positions)
+    norm = Normalizer.for_data(data, cfg.model.relative_positions)
     train_frames, val_frames = data.frames("train"), validation_frames(data, tc.val_max_samples)
     per_epoch = len(train_frames) // tc.batch_size
     if per_epoch == 0:
