@@ -58,12 +58,6 @@ def evaluate_command(
         help="hold a planned close until the arm reaches the plan's close pose or stops "
         "(--no-close-gate: the paper's any-over-horizon rule alone)",
     ),
-    regrasp: bool = typer.Option(
-        True,
-        "--regrasp/--no-regrasp",
-        help="reopen a gripper whose close shut on nothing and undo its latch (ours; "
-        "--no-regrasp: the paper's controller keeps it closed)",
-    ),
     object_position: str = typer.Option(
         "extent_centre",
         "--object-position",
@@ -110,7 +104,6 @@ def evaluate_command(
                 look_ahead=look_ahead,
                 max_step_rad=max_step_rad,
                 close_gate=close_gate,
-                regrasp=regrasp,
             ),
             frontend=FrontendParams(object_position=object_position),
         )

@@ -51,12 +51,6 @@ constants apply here, precisely:
   2000-step policies, seeds 0-39, a plan every cycle: 88 of 120 trials with the gate against
   80 without, drops 7 against 17; the EE closes at the bread's centre height instead of 2-3 cm
   above it.
-- **Regrasp** (`regrasp`, ours; the paper states no recovery from a missed grasp): an arm that
-  has been closed for `regrasp_after_s` with its fingers nearly shut (measured opening under
-  `regrasp_opening`, far narrower than any task object) holds nothing. `check_grasps` reopens
-  it and blocks the grasp rule for `regrasp_cooldown_s`, and the frontend undoes the latch
-  (`RobotFrontend.cancel_grasps`): without it the latched object token rode with the empty
-  gripper, the policy carried nothing to the plate, and the trial ended never grasped.
 Targets are in REF (the static camera frame); an absent hand's arm is left to hold its home pose.
 """
 
@@ -100,12 +94,6 @@ class ControllerParams(BaseModel):
     close_gate_m: float = Field(0.01, gt=0)
     close_gate_speed_mps: float = Field(0.02, gt=0)
     close_gate_max_s: float = Field(1.0, gt=0)
-    # Regrasp (ours; module docstring). Openings are fractions of the full stroke: the
-    # oracle's held croissants kept the fingers at 0.45-0.56, fingers that meet read 0.
-    regrasp: bool = True
-    regrasp_opening: float = Field(0.15, gt=0, lt=1)
-    regrasp_after_s: float = Field(0.5, gt=0)
-    regrasp_cooldown_s: float = Field(0.5, ge=0)
 
 
 @dataclass
@@ -157,8 +145,6 @@ class ChunkController:
         self._wants_close = np.zeros(2, dtype=bool)  # close gate state (ControllerParams)
         self._pending_s = np.zeros(2)
         self._last_ee = self.target_p.copy()
-        self._closed_s = np.zeros(2)  # how long each arm has been commanded closed
-        self._cooldown_s = np.zeros(2)  # regrasp: time left before the arm may close again
         self._close_p, self._close_R = self.target_p.copy(), self.target_R.copy()
 
     def _blend(self, new_p: np.ndarray, new_R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -183,7 +169,7 @@ class ChunkController:
         self._active = np.asarray(chunk.hand_mask, dtype=bool)
         grasp = np.asarray(chunk.grasp)
         above = grasp[: p.grasp_horizon] > p.grasp_threshold  # (horizon, 2)
-        closed = np.any(above, axis=0) & (self._cooldown_s < 1e-9)
+        closed = np.any(above, axis=0)
         if p.close_gate:
             first = np.argmax(above, axis=0)  # the plan's first closed step per arm
             self._close_p = np.asarray(chunk.positions, dtype=np.float64)[first, [0, 1]]
@@ -198,20 +184,6 @@ class ChunkController:
             closed = closed | self._latched
         self._closed = closed
         return self._track(T_ref_ee)
-
-    def check_grasps(self, gripper_opening: np.ndarray) -> np.ndarray:
-        """Before a cycle's plan: (2,) measured openings -> (2,) arms whose close held nothing
-        (module docstring, "Regrasp"); they are reopened and may not close for a while."""
-        p = self.params
-        if not p.regrasp:
-            return np.zeros(2, dtype=bool)
-        shut = np.asarray(gripper_opening, dtype=np.float64) < p.regrasp_opening
-        missed = self._closed & (self._closed_s >= p.regrasp_after_s - 1e-9) & shut
-        self._closed &= ~missed
-        self._latched &= ~missed
-        self._closed_s[missed] = 0.0
-        self._cooldown_s[missed] = p.regrasp_cooldown_s
-        return missed
 
     def advance(self, T_ref_ee: np.ndarray) -> ControlTargets:
         """One cycle without a new plan: execute the stored trajectory's next waypoint (a
@@ -245,9 +217,6 @@ class ChunkController:
         p, active = self.params, self._active
         if p.close_gate:
             self._gate_close(T_ref_ee)
-        dt = 1.0 / p.control_hz
-        self._closed_s = np.where(self._closed, self._closed_s + dt, 0.0)
-        self._cooldown_s = np.maximum(self._cooldown_s - dt, 0.0)
         want_p = p.ema_alpha * self._traj_p[0] + (1 - p.ema_alpha) * self.target_p
         want_R = _slerp(self.target_R, self._traj_R[0], p.ema_alpha)
         step = want_p - self.target_p

@@ -280,9 +280,7 @@ def run_trial(
         while not done:
             start = time.perf_counter()
             inputs = None
-            missed = controller.check_grasps(obs.gripper_opening)
             if frontend is not None:
-                frontend.cancel_grasps(missed)
                 inputs = frontend_step(frontend, obs)
             t1 = time.perf_counter()
             if cycles % params.plan_every == 0:

@@ -233,12 +233,6 @@ class RobotFrontend:
             mask = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * d + 1,) * 2))
         return mask.astype(bool)
 
-    def cancel_grasps(self, missed: np.ndarray) -> None:
-        """(2,) arms whose close held nothing (`ChunkController.check_grasps`): their latched
-        objects go back where they were at the close."""
-        self.latch.cancel(np.asarray(missed, dtype=bool))
-        self.T_ref_objects = self.latch.T_ref_objects.copy()
-
     def step(
         self,
         rgb: np.ndarray,

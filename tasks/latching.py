@@ -12,8 +12,6 @@ Rule details (ours where the paper is silent):
   latched until the next onset. Closing far from objects and sweeping into one latches nothing.
 - Release: the hand opens or is lost (not valid); the object keeps its last pose.
 - Both hands reaching onset in the same frame: the left hand (index 0) chooses first.
-- `cancel`: a grasp that held nothing (the robot's fingers shut on air) is undone; the object
-  goes back to its pose at onset, as if never taken.
 All poses are in one frame of the caller's choice (world, REF or the robot base); the rule is
 equivariant under any rigid change of that frame.
 """
@@ -58,7 +56,6 @@ class Latch:
         self.holder = np.full(len(T0), NO_HOLDER, dtype=np.int8)  # (M,)
         self._held = [NO_HOLDER, NO_HOLDER]  # object index held by each hand
         self._T_ee_obj = [np.eye(4), np.eye(4)]  # inv(T_hand(t0)) T_obj(t0) per hand
-        self._T_obj_onset = [np.eye(4), np.eye(4)]  # T_obj(t0) per hand
         self._was_closed = np.zeros(2, dtype=bool)
 
     def _nearest_free_object(self, p_ee: np.ndarray) -> int:
@@ -83,21 +80,10 @@ class Latch:
                     self._held[h] = obj
                     self.holder[obj] = h
                     self._T_ee_obj[h] = invert_T(T_ref_ee[h]) @ self.T_ref_objects[obj]
-                    self._T_obj_onset[h] = self.T_ref_objects[obj].copy()
             if self._held[h] != NO_HOLDER:
                 self.T_ref_objects[self._held[h]] = T_ref_ee[h] @ self._T_ee_obj[h]
         self._was_closed = closing
         return self.T_ref_objects.copy()
-
-    def cancel(self, hands: np.ndarray) -> None:
-        """Undo the grasps of `hands` (2,) bool: each one's object back at its onset pose, free.
-        The hand counts as still closed until it opens: no new onset before that."""
-        for h in np.flatnonzero(hands):
-            held = self._held[h]
-            if held != NO_HOLDER:
-                self.T_ref_objects[held] = self._T_obj_onset[h]
-                self.holder[held] = NO_HOLDER
-                self._held[h] = NO_HOLDER
 
 
 def latch_objects(

@@ -109,28 +109,6 @@ def test_losing_the_hand_releases_the_object_where_it_was():
     np.testing.assert_allclose(result.T_ref_objects[20:, 0], result.T_ref_objects[[19] * 10, 0])
 
 
-def test_a_cancelled_grasp_puts_the_object_back_and_waits_for_the_hand_to_open():
-    n, t0, t_cancel = 30, 5, 15
-    T_r = _moving_hand(n)
-    start = make_T(np.eye(3), T_r[t0, :3, 3] + [0.01, 0.0, -0.02])
-    latch = Latch(np.stack([start]))
-    valid = np.ones(2, bool)
-    for t in range(n):
-        closed = np.array([False, t >= t0])
-        poses = latch.update(_both(T_r[t : t + 1])[0], closed, valid)
-        if t == t_cancel - 1:
-            assert not np.allclose(poses[0], start)  # carried so far
-            latch.cancel(np.array([False, True]))
-            np.testing.assert_allclose(latch.T_ref_objects[0], start)
-            assert latch.holder[0] == NO_HOLDER
-    # Still closed after the cancel: no new onset, the object stays where it was.
-    np.testing.assert_allclose(poses[0], start)
-    back = _both(T_r[t0 : t0 + 1])[0]
-    latch.update(back, np.array([False, False]), valid)  # opens
-    latch.update(back, np.array([False, True]), valid)  # closes again at the object: onset
-    assert latch.holder[0] == 1
-
-
 def test_incremental_latch_matches_the_batch_rule():
     n = 60
     T_r = _moving_hand(n, seed=5)

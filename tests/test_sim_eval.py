@@ -272,28 +272,6 @@ def test_close_gate_holds_a_planned_close_until_the_arm_arrives_or_stops():
     assert ungated.update(chunk, ee_at(0.05)).closed[1]  # the paper's rule closes at once
 
 
-def test_a_close_that_shuts_on_nothing_reopens_and_waits_before_closing_again():
-    grasp = np.ones((50, 2))
-    chunk = _chunk(np.zeros((50, 3)), grasp)
-    ctl = ChunkController()
-    ctl.reset(HOME)
-    holding, empty = np.array([1.0, 0.6]), np.array([1.0, 0.02])
-    assert ctl.update(chunk, HOME).closed[1]
-    for _ in range(4):  # shut for 0.4 s: not yet judged
-        assert not ctl.check_grasps(empty).any()
-        assert ctl.update(chunk, HOME).closed[1]
-    assert not ctl.check_grasps(holding).any()  # a croissant between the fingers: kept
-    assert ctl.check_grasps(empty).tolist() == [False, True]  # 0.5 s on air: reopened
-    for _ in range(5):  # the plan still closes; the arm waits out 0.5 s open
-        assert not ctl.update(chunk, HOME).closed[1]
-    assert ctl.update(chunk, HOME).closed[1]
-    off = ChunkController(ControllerParams(regrasp=False))
-    off.reset(HOME)
-    for _ in range(10):
-        off.update(chunk, HOME)
-    assert not off.check_grasps(empty).any()
-
-
 def test_overlap_blend_moves_gradually_from_the_old_plan_to_the_new():
     ctl = ChunkController(ControllerParams(ema_alpha=1.0))
     ctl.reset(HOME)
