@@ -58,6 +58,12 @@ def evaluate_command(
         help="hold a planned close until the arm reaches the plan's close pose or stops "
         "(--no-close-gate: the paper's any-over-horizon rule alone)",
     ),
+    release_gate: bool = typer.Option(
+        True,
+        "--release-gate/--no-release-gate",
+        help="open a held arm whose plan releases later in the chunk once it has stopped "
+        "(--no-release-gate: the executed step's grasp alone)",
+    ),
     object_position: str = typer.Option(
         "extent_centre",
         "--object-position",
@@ -104,6 +110,7 @@ def evaluate_command(
                 look_ahead=look_ahead,
                 max_step_rad=max_step_rad,
                 close_gate=close_gate,
+                release_gate=release_gate,
             ),
             frontend=FrontendParams(object_position=object_position),
         )

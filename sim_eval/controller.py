@@ -41,6 +41,12 @@ constants apply here, precisely:
   the any-rule it would open only when all of steps 0-10 did, and step 0 restates the observed
   closed state: a policy holding the bread over the plate planned the release 21-25 steps
   ahead at every cycle, and the gripper never opened.
+- **Release gate** (`release_gate`, ours, on by default): the release, too, can stay ahead of
+  the arm. Policies that had brought the croissant 2-3 cm over the plate held it there for
+  15 s, the executed step planning it closed (0.94-0.96), and timed out. A closed arm held
+  for `release_gate_min_s` whose plan opens anywhere from the executed step on opens once
+  the arm has stopped or reached the plan's release pose (the close gate's speed and
+  distance); those two trials then served the bread.
 - **Close gate** (`close_gate`, ours, on by default; the paper states the any-rule alone):
   the rule fires while the arm is still descending fast. The plan closes 0-0.37 s ahead, the
   tracked target lags the plan and the gripper shuts in 0.1 s, so the fingers closed 2-3 cm
@@ -94,6 +100,9 @@ class ControllerParams(BaseModel):
     close_gate_m: float = Field(0.01, gt=0)
     close_gate_speed_mps: float = Field(0.02, gt=0)
     close_gate_max_s: float = Field(1.0, gt=0)
+    # Release gate (ours; module docstring).
+    release_gate: bool = True
+    release_gate_min_s: float = Field(1.0, ge=0)
 
 
 @dataclass
@@ -145,6 +154,7 @@ class ChunkController:
         self._wants_close = np.zeros(2, dtype=bool)  # close gate state (ControllerParams)
         self._pending_s = np.zeros(2)
         self._last_ee = self.target_p.copy()
+        self._held_s = np.zeros(2)  # how long each arm has been commanded closed
         self._close_p, self._close_R = self.target_p.copy(), self.target_R.copy()
 
     def _blend(self, new_p: np.ndarray, new_R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -178,6 +188,17 @@ class ChunkController:
         if p.release_at_waypoint:
             holding = grasp[self._index[0]] > p.grasp_threshold
             closed = np.where(self._closed, holding, closed)
+            if p.release_gate:
+                later = grasp[self._index[0] :] <= p.grasp_threshold  # (K - look_ahead, 2)
+                first = self._index[0] + np.argmax(later, axis=0)
+                release_p = np.asarray(chunk.positions, dtype=np.float64)[first, [0, 1]]
+                ee = np.asarray(T_ref_ee, dtype=np.float64)[:, :3, 3]
+                speed = np.linalg.norm(ee - self._last_ee, axis=-1) * p.control_hz
+                settled = (speed < p.close_gate_speed_mps) | (
+                    np.linalg.norm(ee - release_p, axis=-1) < p.close_gate_m
+                )
+                opens = self._closed & later.any(axis=0) & settled
+                closed &= ~(opens & (self._held_s >= p.release_gate_min_s - 1e-9))
         closed &= self._active
         if p.grasp_latch:
             self._latched |= closed
@@ -217,6 +238,7 @@ class ChunkController:
         p, active = self.params, self._active
         if p.close_gate:
             self._gate_close(T_ref_ee)
+        self._held_s = np.where(self._closed, self._held_s + 1.0 / p.control_hz, 0.0)
         want_p = p.ema_alpha * self._traj_p[0] + (1 - p.ema_alpha) * self.target_p
         want_R = _slerp(self.target_R, self._traj_R[0], p.ema_alpha)
         step = want_p - self.target_p

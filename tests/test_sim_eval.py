@@ -243,6 +243,36 @@ def test_closed_gripper_opens_when_the_executed_step_plans_it_open():
         assert ctl.update(_chunk(np.zeros((50, 3)), grasp_until(21)), HOME).closed[1] != opens
 
 
+def test_release_gate_opens_a_held_arm_that_has_stopped_under_a_later_planned_release():
+    closed_until_40 = np.zeros((50, 2))
+    closed_until_40[:40, 1] = 1.0  # the executed step 25 holds; the release is 15 steps later
+    positions = np.zeros((50, 3))
+    positions[40:, 2] = 0.05  # the plan's release pose: 5 cm up
+
+    def ee_at(z: float) -> np.ndarray:
+        T = np.broadcast_to(np.eye(4), (2, 4, 4)).copy()
+        T[:, 2, 3] = z
+        return T
+
+    gated, plain = ChunkController(), ChunkController(ControllerParams(release_gate=False))
+    for ctl in (gated, plain):
+        ctl.reset(HOME)
+        for _ in range(10):  # held for 1 s, still
+            assert ctl.update(_chunk(positions, np.ones((50, 2))), HOME).closed[1]
+    assert plain.update(_chunk(positions, closed_until_40), HOME).closed[1]  # step 25 holds
+    moving = ChunkController()
+    moving.reset(HOME)
+    for i in range(10):
+        moving.update(_chunk(positions, np.ones((50, 2))), ee_at(0.01 * i))
+    assert moving.update(_chunk(positions, closed_until_40), ee_at(0.1)).closed[1]  # 10 cm/s
+    assert not moving.update(_chunk(positions, closed_until_40), ee_at(0.05)).closed[1]  # there
+    assert not gated.update(_chunk(positions, closed_until_40), HOME).closed[1]  # stopped
+    fresh = ChunkController()
+    fresh.reset(HOME)
+    fresh.update(_chunk(positions, np.ones((50, 2))), HOME)
+    assert fresh.update(_chunk(positions, closed_until_40), HOME).closed[1]  # held 0.1 s only
+
+
 def test_close_gate_holds_a_planned_close_until_the_arm_arrives_or_stops():
     """The plan closes at step 5 at 2 cm height and lifts after; the arm is 5 cm up."""
     positions = np.zeros((50, 3))
