@@ -41,12 +41,6 @@ constants apply here, precisely:
   the any-rule it would open only when all of steps 0-10 did, and step 0 restates the observed
   closed state: a policy holding the bread over the plate planned the release 21-25 steps
   ahead at every cycle, and the gripper never opened.
-- **Release gate** (`release_gate`, ours, on by default): the release, too, can stay ahead of
-  the arm. Policies that had brought the croissant 2-3 cm over the plate held it there for
-  15 s, the executed step planning it closed (0.94-0.96), and timed out. A closed arm held
-  for `release_gate_min_s` whose plan opens anywhere from the executed step on opens once
-  the arm has stopped or reached the plan's release pose (the close gate's speed and
-  distance); those two trials then served the bread.
 - **Close gate** (`close_gate`, ours, on by default; the paper states the any-rule alone):
   the rule fires while the arm is still descending fast. The plan closes 0-0.37 s ahead, the
   tracked target lags the plan and the gripper shuts in 0.1 s, so the fingers closed 2-3 cm
@@ -57,6 +51,13 @@ constants apply here, precisely:
   2000-step policies, seeds 0-39, a plan every cycle: 88 of 120 trials with the gate against
   80 without, drops 7 against 17; the EE closes at the bread's centre height instead of 2-3 cm
   above it.
+- **Release gate** (`release_gate`, ours, on by default): the release, too, can stay ahead of
+  the arm. Policies that had brought the croissant down over the plate held it there for
+  15 s, the executed step planning it closed (0.94-0.96), and timed out. A closed arm held
+  for `release_gate_min_s` whose plan opens anywhere from the executed step on opens once
+  the arm has stopped or reached the plan's release pose (the close gate's speed and
+  distance). Two 6000-step policies, seeds 0-79, paired: 135 of 160 trials against 131; of
+  the five timeouts that changed, four served the bread and one put it off the plate.
 Targets are in REF (the static camera frame); an absent hand's arm is left to hold its home pose.
 """
 
@@ -220,7 +221,6 @@ class ChunkController:
         waiting = self._wants_close
         ee = np.asarray(T_ref_ee, dtype=np.float64)[:, :3, 3]
         speed = np.linalg.norm(ee - self._last_ee, axis=-1) * p.control_hz
-        self._last_ee = ee
         self._pending_s = np.where(waiting, self._pending_s + 1.0 / p.control_hz, 0.0)
         arrived = np.linalg.norm(ee - self._close_p, axis=-1) < p.close_gate_m
         release = (
@@ -238,6 +238,7 @@ class ChunkController:
         p, active = self.params, self._active
         if p.close_gate:
             self._gate_close(T_ref_ee)
+        self._last_ee = np.asarray(T_ref_ee, dtype=np.float64)[:, :3, 3].copy()  # gates' speed
         self._held_s = np.where(self._closed, self._held_s + 1.0 / p.control_hz, 0.0)
         want_p = p.ema_alpha * self._traj_p[0] + (1 - p.ema_alpha) * self.target_p
         want_R = _slerp(self.target_R, self._traj_R[0], p.ema_alpha)
