@@ -193,12 +193,7 @@ class ChunkController:
                 later = grasp[self._index[0] :] <= p.grasp_threshold  # (K - look_ahead, 2)
                 first = self._index[0] + np.argmax(later, axis=0)
                 release_p = np.asarray(chunk.positions, dtype=np.float64)[first, [0, 1]]
-                ee = np.asarray(T_ref_ee, dtype=np.float64)[:, :3, 3]
-                speed = np.linalg.norm(ee - self._last_ee, axis=-1) * p.control_hz
-                settled = (speed < p.close_gate_speed_mps) | (
-                    np.linalg.norm(ee - release_p, axis=-1) < p.close_gate_m
-                )
-                opens = self._closed & later.any(axis=0) & settled
+                opens = self._closed & later.any(axis=0) & self._settled(T_ref_ee, release_p)
                 closed &= ~(opens & (self._held_s >= p.release_gate_min_s - 1e-9))
         closed &= self._active
         if p.grasp_latch:
@@ -214,18 +209,22 @@ class ChunkController:
             self._traj_p, self._traj_R = self._traj_p[1:], self._traj_R[1:]
         return self._track(T_ref_ee)
 
+    def _settled(self, T_ref_ee: np.ndarray, pose_p: np.ndarray) -> np.ndarray:
+        """(2,) arms whose measured EE is within `close_gate_m` of `pose_p` (2, 3) or has moved
+        under `close_gate_speed_mps` since the last cycle: where either gate lets go."""
+        p = self.params
+        ee = np.asarray(T_ref_ee, dtype=np.float64)[:, :3, 3]
+        speed = np.linalg.norm(ee - self._last_ee, axis=-1) * p.control_hz
+        arrived = np.linalg.norm(ee - pose_p, axis=-1) < p.close_gate_m
+        return arrived | (speed < p.close_gate_speed_mps)
+
     def _gate_close(self, T_ref_ee: np.ndarray) -> None:
         """Hold back a close the plan wants until the arm has arrived or stopped; meanwhile
         aim the arm at the plan's close pose instead of the waypoints after it."""
         p = self.params
         waiting = self._wants_close
-        ee = np.asarray(T_ref_ee, dtype=np.float64)[:, :3, 3]
-        speed = np.linalg.norm(ee - self._last_ee, axis=-1) * p.control_hz
         self._pending_s = np.where(waiting, self._pending_s + 1.0 / p.control_hz, 0.0)
-        arrived = np.linalg.norm(ee - self._close_p, axis=-1) < p.close_gate_m
-        release = (
-            arrived | (speed < p.close_gate_speed_mps) | (self._pending_s > p.close_gate_max_s)
-        )
+        release = self._settled(T_ref_ee, self._close_p) | (self._pending_s > p.close_gate_max_s)
         hold = waiting & ~release
         self._closed = np.where(waiting, ~hold, self._closed)
         self._latched &= ~hold
