@@ -158,7 +158,8 @@ class HandKey:
 
 def _min_jerk(s: np.ndarray) -> np.ndarray:
     s = np.clip(s, 0.0, 1.0)
-    return s**3 * (10 - 15 * s + 6 * s**2)
+    # Clipped again: near s = 1 the polynomial can round to 1 + 1 ulp, which Slerp rejects.
+    return np.clip(s**3 * (10 - 15 * s + 6 * s**2), 0.0, 1.0)
 
 
 def _view_rotation(ypr: np.ndarray) -> np.ndarray:

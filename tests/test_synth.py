@@ -27,6 +27,7 @@ from sim_eval.demonstration import (
     DemoParams,
     HandParams,
     TimelineParams,
+    _min_jerk,
     script_demonstration,
 )
 from sim_eval.env import EnvParams
@@ -418,6 +419,17 @@ def test_hand_never_passes_through_the_table_top() -> None:
         height = lm[..., 2] - layout.table_height_m
         over_table = (lm[..., 1] > 0) & (np.abs(lm[..., 0]) < TABLE_SIZE_XY[0] / 2)
         assert not (over_table & (height < 0.0) & (height > -TABLE_THICKNESS)).any(), seed
+
+
+def test_min_jerk_profile_stays_within_its_ends() -> None:
+    # Near s = 1 the quintic rounds to 1 + 1 ulp (at s = 0.99999496 among others); one such
+    # frame in about 1,300 sampled demonstrations made Slerp refuse the whole pinch track.
+    s = np.linspace(0.99999, 1.0, 20001)
+    quintic = s**3 * (10 - 15 * s + 6 * s**2)
+    assert (quintic > 1.0).any()
+    profile = _min_jerk(s)
+    assert profile.max() == 1.0
+    assert np.array_equal(profile[quintic <= 1.0], quintic[quintic <= 1.0])
 
 
 def _sweep_baseline_m(episode_seed: int) -> float:
