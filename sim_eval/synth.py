@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import queue
+import re
 import shutil
 import threading
 from collections.abc import Callable, Iterator
@@ -67,6 +68,15 @@ def episode_name(task: str, seed: int, index: int) -> str:
 
 def _episode_seed(seed: int, index: int) -> int:
     return int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
+
+
+def upload_episode_seed(name: str) -> tuple[str, int] | None:
+    """The task and `generate_episode` seed of an upload named by `episode_name`; None for any
+    other name."""
+    match = re.fullmatch(r"synth_(\w+)_s(\d+)_e(\d+)", name)
+    if match is None:
+        return None
+    return match[1], _episode_seed(int(match[2]), int(match[3]))
 
 
 def _hands_at(demo: Demonstration, t_s: np.ndarray) -> dict[str, np.ndarray]:

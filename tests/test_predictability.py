@@ -1,0 +1,65 @@
+"""The chunk-error floor of the synthetic demonstrations (sim_eval/predictability.py, issue 6):
+uncertain where the script is about to draw a dwell or a via point, near zero where the hand
+holds still, and the replayed draws script the same demonstration."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sim_eval.demonstration import script_demonstration
+from sim_eval.predictability import (
+    FloorParams,
+    _ReplayedDraws,
+    chunk_floor,
+    manipulation_frames,
+)
+from sim_eval.scenes import sample_layout
+from sim_eval.synth import SynthParams, episode_name, upload_episode_seed
+
+FPS = SynthParams().fps
+
+
+def _episode(seed: int):
+    rng = np.random.default_rng(seed)
+    layout = sample_layout("serve_bread", rng)
+    recording = _ReplayedDraws(rng)
+    return layout, recording, script_demonstration(layout, recording)
+
+
+def test_replayed_draws_script_the_recorded_demonstration() -> None:
+    layout, recording, demo = _episode(3)
+    replay = _ReplayedDraws(np.random.default_rng(99), recording.log)
+    again = script_demonstration(layout, replay)
+    t = np.arange(0.0, demo.duration_s, 1 / FPS)
+    assert np.array_equal(again.pinch_pose(t)[0], demo.pinch_pose(t)[0])
+    # Redrawing the last draw (the hand's slow wander) changes the pinch track.
+    fresh = _ReplayedDraws(
+        np.random.default_rng(99), recording.log, frozenset([len(recording.log) - 1])
+    )
+    other = script_demonstration(layout, fresh)
+    assert not np.allclose(other.pinch_pose(t)[0], demo.pinch_pose(t)[0])
+
+
+def test_floor_is_wide_before_the_reach_and_near_zero_in_the_final_hold() -> None:
+    task, seed = upload_episode_seed(episode_name("serve_bread", 200, 19))
+    _, _, demo = _episode(seed)
+    hold_start = demo.hand_keys[-2].t  # the hand is back at rest until the recording ends
+    before_reach = manipulation_frames(demo, FPS)[:3]
+    hold = np.arange(int(hold_start * FPS) + 2, int(demo.duration_s * FPS) - 10, 8)
+    (floor,) = chunk_floor(
+        task,
+        seed,
+        np.concatenate([before_reach, hold]),
+        np.random.default_rng(0),
+        fps=FPS,
+        horizon=50,
+        params=FloorParams(demos=300, radii=(3.0,)),
+    ).values()
+    assert floor.coverage == 1.0
+    # When the reach starts (a 0-0.3 s dwell) and where it goes (via points jittered by 5 cm)
+    # are the script's, not the frame's: tens of millimetres over the chunk.
+    assert np.all(floor.mean_m[:3] > 0.02)
+    # Resting after the task, only the slow wander is unknown.
+    assert np.all(floor.mean_m[3:] < 0.005)
+    # Two independent draws differ by more than either does from their mean.
+    assert np.all(floor.sampled_m > floor.mean_m)
