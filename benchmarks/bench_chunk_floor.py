@@ -110,12 +110,15 @@ def main() -> None:
                 policy.model, data, policy.norm, rows[covered], policy.config, torch.device("cpu")
             )
         print(f"radius {radius}: {covered.sum()} frames covered")
-        for label, floor_m, key in (
-            ("a deterministic prediction", mean[r], "plan_position_error_mm"),
-            ("a perfect sampler from noise", sampled[r], "position_error_mm"),
+        for label, floors, key in (
+            ("a deterministic prediction", mean, "plan_position_error_mm"),
+            ("a perfect sampler from noise", sampled, "position_error_mm"),
         ):
-            floor_mm = 1000 * float(np.nanmean(floor_m))
+            floor_mm = 1000 * float(np.nanmean(floors[r]))
             line = f"  floor of {label}: {floor_mm:.1f} mm"
+            if r < len(params.radii) - 1:
+                wide_mm = 1000 * float(np.nanmean(floors[-1][covered]))
+                line += f" (radius {params.radii[-1]} on these frames: {wide_mm:.1f} mm)"
             if key in run_mm:
                 line += f"; run {key} {run_mm[key]:.1f} mm = {run_mm[key] / floor_mm:.2f}x"
             print(line)
