@@ -28,8 +28,9 @@ app = typer.Typer(
 F = TypeVar("F", bound=Callable[..., Any])
 
 
-def command(name: str | None = None) -> Callable[[F], F]:
-    """Register a subcommand whose `HumanEgoError`s become one error line and exit code 1."""
+def command(name: str | None = None, **settings: Any) -> Callable[[F], F]:
+    """Register a subcommand whose `HumanEgoError`s become one error line and exit code 1;
+    `settings` go to `typer.Typer.command`."""
 
     def decorate(fn: F) -> F:
         @functools.wraps(fn)
@@ -40,7 +41,7 @@ def command(name: str | None = None) -> Callable[[F], F]:
                 typer.echo(f"error: {error}", err=True)
                 raise typer.Exit(1) from None
 
-        app.command(name)(wrapper)
+        app.command(name, **settings)(wrapper)
         return fn
 
     return decorate

@@ -22,7 +22,8 @@ def available_benchmarks() -> list[str]:
     return sorted(p.stem.removeprefix("bench_") for p in BENCHMARKS_DIR.glob("bench_*.py"))
 
 
-@command("bench")
+# Unknown options (`--run RUN`) are the benchmark's own and go on to it with the arguments.
+@command("bench", context_settings={"ignore_unknown_options": True, "allow_extra_args": True})
 def bench(
     name: str = typer.Argument(None, help="benchmark to run; omit to list them"),
     args: list[str] = typer.Argument(None, help="arguments passed on to the benchmark"),

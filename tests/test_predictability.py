@@ -1,11 +1,17 @@
 """The chunk-error floor of the synthetic demonstrations (sim_eval/predictability.py, issue 6):
 uncertain where the script is about to draw a dwell or a via point, near zero where the hand
-holds still, and the replayed draws script the same demonstration."""
+holds still, the replayed draws script the same demonstration, and `humanego bench
+chunk_floor` gets its own options."""
 
 from __future__ import annotations
 
-import numpy as np
+from pathlib import Path
 
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from flows.cli import app
 from sim_eval.demonstration import script_demonstration
 from sim_eval.predictability import (
     FloorParams,
@@ -15,6 +21,9 @@ from sim_eval.predictability import (
 )
 from sim_eval.scenes import sample_layout
 from sim_eval.synth import SynthParams, episode_name, upload_episode_seed
+from storage.datasets import open_dataset, register_dataset
+from storage.registry import Registry
+from storage.settings import Settings
 
 FPS = SynthParams().fps
 
@@ -63,3 +72,16 @@ def test_floor_is_wide_before_the_reach_and_near_zero_in_the_final_hold() -> Non
     assert np.all(floor.mean_m[3:] < 0.005)
     # Two independent draws differ by more than either does from their mean.
     assert np.all(floor.sampled_m > floor.mean_m)
+
+
+def test_bench_takes_its_own_options_and_refuses_a_dataset_of_real_recordings(
+    data_settings: Settings, small_dataset: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    registry = Registry.from_settings(data_settings)
+    dataset = open_dataset(small_dataset)
+    register_dataset(registry, dataset)
+    registry.close()
+    result = CliRunner().invoke(app, ["bench", "chunk_floor", "--dataset", dataset.info.id])
+    assert result.exit_code == 1
+    # The fixture's episodes have no upload in the registry, so none can be rescripted.
+    assert "is not a synthetic upload" in capfd.readouterr().err
