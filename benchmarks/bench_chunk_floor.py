@@ -8,7 +8,7 @@ radius covers, as the offline metrics evaluate it (tasks/policy/train.py `evalua
 The bench prints both floors, the run's errors over the same frames and their ratios, and the
 issue's 2 cm target against the sampler floor.
 
-Run: `humanego bench chunk_floor --run RUN` or `--dataset ID` (about 40 s per validation
+Run: `humanego bench chunk_floor --run RUN` or `--dataset ID` (about a minute per validation
 episode at the default 3000 demonstrations per scene).
 """
 
@@ -45,6 +45,7 @@ def main() -> None:
     from storage.datasets import open_registered_dataset
     from storage.registry.db import Registry
     from storage.settings import get_settings
+    from tasks.policy.config import PolicyConfig
     from tasks.policy.data import CHUNK_SIZE, load_policy_data, validation_frames
     from tasks.policy.inference import Policy
     from tasks.policy.train import evaluate_policy
@@ -61,7 +62,7 @@ def main() -> None:
         policy = Policy.load(checkpoint)
     if dataset_id is None:
         raise SystemExit("give --run RUN or --dataset ID")
-    val_samples = policy.config.train.val_max_samples if policy else 256
+    val_samples = (policy.config if policy else PolicyConfig()).train.val_max_samples
 
     registry = Registry.from_settings(get_settings())
     dataset = open_registered_dataset(registry, dataset_id)
@@ -123,9 +124,11 @@ def main() -> None:
                 line += f"; run {key} {run_mm[key]:.1f} mm = {run_mm[key] / floor_mm:.2f}x"
             print(line)
     widest = 1000 * float(np.nanmean(sampled[-1]))
+    covered = int(np.isfinite(sampled[-1]).sum())
     print(
         f"issue 6's {ISSUE_TARGET_MM:.0f} mm target = {ISSUE_TARGET_MM / widest:.2f}x the "
-        f"sampler floor at radius {params.radii[-1]}"
+        f"sampler floor at radius {params.radii[-1]}, over {covered} of {len(rows)} frames"
+        + ("" if covered == len(rows) else " (the sparse frames left out: more --demos cover more)")
     )
 
 
