@@ -190,6 +190,10 @@ class Demonstration:
     T_body_rest: np.ndarray
     mirror_hand: bool = False
 
+    def num_frames(self, fps: float) -> int:
+        """Frames a recording of it at `fps` holds: one at t = 0, then one every 1 / fps."""
+        return int(np.floor(self.duration_s * fps)) + 1
+
     # --- head ------------------------------------------------------------------------------
     def T_world_rgb(self, t_s: np.ndarray) -> np.ndarray:
         """(N, 4, 4) true RGB camera poses (stored-image axes)."""

@@ -97,7 +97,7 @@ class _ReplayedDraws:
 
 
 def _frame_times(demo: Demonstration, fps: float) -> np.ndarray:
-    return np.arange(int(np.floor(demo.duration_s * fps)) + 1) / fps
+    return np.arange(demo.num_frames(fps)) / fps
 
 
 def manipulation_frames(demo: Demonstration, fps: float) -> np.ndarray:

@@ -179,7 +179,7 @@ def generate_episode(
 
     # Device-time clocks: RGB frames, SLAM frames (hand rows) and the 1 kHz trajectory.
     t0_ns = int(rng.integers(20, 2000)) * 1_000_000_000
-    num_frames = int(np.floor(demo.duration_s * p.fps)) + 1
+    num_frames = demo.num_frames(p.fps)
     rgb_ns = t0_ns + np.round(np.arange(num_frames) * 1e9 / p.fps).astype(np.int64)
     slam_start_ns = t0_ns + int(p.slam_offset_ms * 1e6)
     num_slam = int((rgb_ns[-1] - slam_start_ns) * 1e-9 * p.slam_fps) + 1

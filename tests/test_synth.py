@@ -439,7 +439,7 @@ def _sweep_baseline_m(episode_seed: int) -> float:
     rng = np.random.default_rng(episode_seed)
     demo = script_demonstration(sample_layout("serve_bread", rng), rng)
     fps = SynthParams().fps
-    t_s = np.arange(int(np.floor(demo.duration_s * fps)) + 1) / fps
+    t_s = np.arange(demo.num_frames(fps)) / fps
     t_ns = np.round(t_s * 1e9).astype(np.int64)
     calibration_json = DEFAULT_CALIBRATION_JSON.read_text()
     T_world_rgb = demo.T_world_rgb(t_s)
