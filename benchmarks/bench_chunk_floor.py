@@ -18,26 +18,19 @@ import argparse
 
 import numpy as np
 
+from schemas.errors import HumanEgoError
+
 ISSUE_TARGET_MM = 20.0
 
 
-def _run(run_id: str) -> tuple[str, str]:
-    """A run's dataset id and checkpoint."""
-    from storage.registry.db import Registry
-    from storage.registry.models import TrainingRun
-    from storage.settings import get_settings
-
-    registry = Registry.from_settings(get_settings())
-    with registry.transaction() as session:
-        run = session.get(TrainingRun, run_id)
-        if run is None:
-            raise SystemExit(f"--run {run_id}: not in the registry (see `humanego runs`)")
-        if run.checkpoint is None:
-            raise SystemExit(f"--run {run_id}: no checkpoint yet")
-        return run.dataset_id, run.checkpoint
-
-
 def main() -> None:
+    try:
+        _bench()
+    except HumanEgoError as error:  # one error line, as the CLI gives
+        raise SystemExit(f"error: {error}") from None
+
+
+def _bench() -> None:
     import torch
 
     from sim_eval.predictability import FloorParams, chunk_floor
@@ -45,6 +38,7 @@ def main() -> None:
     from storage.datasets import open_registered_dataset
     from storage.registry.db import Registry
     from storage.settings import get_settings
+    from storage.training_runs import training_run
     from tasks.policy.config import PolicyConfig
     from tasks.policy.data import CHUNK_SIZE, load_policy_data, validation_frames
     from tasks.policy.inference import Policy
@@ -55,16 +49,17 @@ def main() -> None:
     parser.add_argument("--dataset", help="a dataset of synthetic uploads (without --run)")
     parser.add_argument("--demos", type=int, default=FloorParams().demos)
     args = parser.parse_args()
+    registry = Registry.from_settings(get_settings())
     policy = None
     dataset_id = args.dataset
     if args.run:
-        dataset_id, checkpoint = _run(args.run)
-        policy = Policy.load(checkpoint)
+        run = training_run(registry, args.run)
+        if run.checkpoint is None:
+            raise HumanEgoError(f"--run {args.run}: no checkpoint yet")
+        dataset_id, policy = run.dataset_id, Policy.load(run.checkpoint)
     if dataset_id is None:
-        raise SystemExit("give --run RUN or --dataset ID")
+        raise HumanEgoError("give --run RUN or --dataset ID")
     val_samples = (policy.config if policy else PolicyConfig()).train.val_max_samples
-
-    registry = Registry.from_settings(get_settings())
     dataset = open_registered_dataset(registry, dataset_id)
     data = load_policy_data(dataset.path)
     rows = validation_frames(data, val_samples)
@@ -83,7 +78,7 @@ def main() -> None:
         recording = registry.recording(episodes["recording_id"][k])
         upload = upload_episode_seed(recording.original_name) if recording else None
         if upload is None:
-            raise SystemExit(f"dataset {dataset_id}: episode {e} is not a synthetic upload")
+            raise HumanEgoError(f"dataset {dataset_id}: episode {e} is not a synthetic upload")
         here = episode_of == e
         floors = chunk_floor(
             *upload,
