@@ -17,12 +17,10 @@ constants apply here, precisely:
 - **Safety cage**: each cycle's target moves at most 0.08 m and `max_step_rad` from the previous
   one. The paper gives 0.08 m and 0.02 rad and observed no clamp in normal rollouts; here 0.02
   rad (11.5 degrees/s at 10 Hz, where the demonstrated hands turn the jaw up to 40 degrees in a
-  1.6 s descent) clamped in 92% of the cycles before the first close, and through the coupled
-  cut below it slowed the position too: the arm lagged the plan, and the grasp rule, which
-  reads the plan's timing, closed above the bread. Our default is 0.15 rad, a guard against
-  outliers as the paper describes it: the same 2000-step policy on seeds 0-39 (a plan every
-  second cycle) clamped in 7% of those cycles and served the bread in 19 of 40 trials, against
-  14 of 40 at 0.02 (20 at 0.06, clamping in 37%).
+  1.6 s descent) clamped in most cycles before the first close, and through the coupled cut
+  below it slowed the position too: the arm lagged the plan, and the grasp rule, which reads
+  the plan's timing, closed above the bread. Our default is 0.15 rad, a guard against outliers
+  as the paper describes it, which seldom clamps (docs/results.md, "Safety cage").
   The paper gives the two limits, not how a step that exceeds one is cut. By default
   (`couple_cage`) the whole step shrinks by the same fraction, so the target stays on the path
   from the previous target to the wanted pose; cut independently, a position step the cage
@@ -32,32 +30,29 @@ constants apply here, precisely:
 - **Grasp**: an arm closes when *any* of the first `grasp_horizon` steps of the current chunk
   has a grasp value above 0.6 (any-over-horizon rule); with `grasp_latch` it then stays closed
   for the episode (off by default: Serve Bread must release the bread). The paper reads the
-  whole chunk (`grasp_horizon=50`); our default reads steps 0-10 (0.37 s ahead). Measured with
-  `humanego probe` along the oracle's rollout: the whole chunk closes at the start pose, 14 cm
-  above the bread (a human hand that far away closes 1.2-2.2 s later, within the 1.67 s
-  chunk), steps 0-25 close 9.5 cm away, steps 0-10 at 4.9 cm, where the oracle closes at 3.5.
+  whole chunk (`grasp_horizon=50`); our default reads steps 0-10 (0.37 s ahead). Over the whole
+  chunk the rule closes at the start pose, far above the bread: a human hand that far from it
+  closes within the 1.67 s the chunk spans. A shorter horizon closes nearer to where the oracle
+  closes (`humanego probe` shows where each horizon closes; docs/results.md, "Grasp horizon").
 - **Release** (`release_at_waypoint`, ours: the paper states the closing rule only): a closed
   arm opens when the step being executed (the first waypoint, chunk step 25) plans it open. By
   the any-rule it would open only when all of steps 0-10 did, and step 0 restates the observed
-  closed state: a policy holding the bread over the plate planned the release 21-25 steps
-  ahead at every cycle, and the gripper never opened.
+  closed state: a policy holding the bread over the plate planned the release past step 10 at
+  every cycle, and the gripper never opened.
 - **Close gate** (`close_gate`, ours, on by default; the paper states the any-rule alone):
   the rule fires while the arm is still descending fast. The plan closes 0-0.37 s ahead, the
-  tracked target lags the plan and the gripper shuts in 0.1 s, so the fingers closed 2-3 cm
-  above where the plan put them and pinched the bread's top; it slipped out or dropped in
-  transport. With the gate, an open arm whose plan closes first goes to the plan's close pose
-  (its first closed step, not the lift after it), and closes when its measured EE is within
-  1 cm of that pose, has stopped (a finger resting on the bread), or after 1 s. Three
-  2000-step policies, seeds 0-39, a plan every cycle: 88 of 120 trials with the gate against
-  80 without, drops 7 against 17; the EE closes at the bread's centre height instead of 2-3 cm
-  above it.
+  tracked target lags the plan and the gripper shuts in 0.1 s, so the fingers closed above
+  where the plan put them and pinched the bread's top; it slipped out or dropped in transport.
+  With the gate, an open arm whose plan closes first goes to the plan's close pose (its first
+  closed step, not the lift after it), and closes when its measured EE is within 1 cm of that
+  pose, has stopped (a finger resting on the bread), or after 1 s. The EE then closes at the
+  bread's centre height, and fewer trials drop the bread (docs/results.md, "Close gate").
 - **Release gate** (`release_gate`, ours, on by default): the release, too, can stay ahead of
-  the arm. Policies that had brought the croissant down over the plate held it there for
-  15 s, the executed step planning it closed (0.94-0.96), and timed out. A closed arm held
-  for `release_gate_min_s` whose plan opens anywhere from the executed step on opens once
-  the arm has stopped or reached the plan's release pose (the close gate's speed and
-  distance). Two 6000-step policies, seeds 0-79, paired: 135 of 160 trials against 131; of
-  the five timeouts that changed, four served the bread and one put it off the plate.
+  the arm. Policies that had brought the croissant down over the plate held it there, the
+  executed step planning it closed, until the trial timed out. A closed arm held for
+  `release_gate_min_s` whose plan opens anywhere from the executed step on opens once the arm
+  has stopped or reached the plan's release pose (the close gate's speed and distance).
+  Paired figures: docs/results.md, "Release gate".
 Targets are in REF (the static camera frame); an absent hand's arm is left to hold its home pose.
 """
 

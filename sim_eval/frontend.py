@@ -90,8 +90,8 @@ class FrontendParams(BaseModel):
     # section 3.5 reads. On the croissant the human pipeline's estimate lay 0.6 cm towards the
     # camera across the bread and 0.5 cm low (45 synthetic recordings); on the robot (16
     # seeds) the keypoint centroid lay 0.9 cm towards it and 0.1 cm high, the extent centre
-    # 0.3 cm and 0.4 cm. Neither matches better on both axes, and one 2000-step policy served
-    # 27 of 40 trials with the keypoint centroid, 29 of 40 with the extent centre.
+    # 0.3 cm and 0.4 cm. Neither matches better on both axes, and neither served clearly better
+    # on the robot (docs/results.md, "Object position on the robot").
     object_position: ObjectPosition = "extent_centre"
     arm_dilation_px: int = Field(2, ge=0)
     # The training images' look (tasks/visual.py): the same renderer and inpainting settings.

@@ -34,10 +34,9 @@ class ModelConfig(_Strict):
     patch_size: int = Field(16, ge=4)  # 16x16 patches on 240x320 (appendix I)
     # True: chunk positions as offsets from the current hand position (tasks/policy/data.
     # Normalizer); False: absolute REF positions. The paper leaves the parameterisation open.
-    # Absolute is our default: with offsets, a cpu-small policy closed wherever along the bread
-    # its arm started (close-vs-start slope 0.6-1.1, where the demonstrations give 0.26) and
-    # served 20 of 40 simulated trials; with absolute positions the grasp point is nearly the
-    # object token's position, and the same 2000-step training served 30 of 40.
+    # Absolute is our default: with offsets, a policy closed wherever along the bread its arm
+    # started; with absolute positions the grasp point is nearly the object token's position
+    # (docs/results.md, "Position parameterisation").
     relative_positions: bool = False
     use_image: bool = True  # ablation switches (section 4.4)
     use_ict: bool = True
@@ -101,9 +100,8 @@ class AugmentConfig(_Strict):
     # axis in REF, every token block that refers to it moving consistently, and its chunk is
     # relabelled as a return: back to the demonstrated pose at `recovery_speed_mps`, then the
     # demonstration, delayed by the return. 45 demonstrations cover the hand's path and little
-    # beside it; a robot that drifted 8 cm beside the bread sat there with its grasp open.
-    # 6000-step trainings, seeds 0-39 on the robot: 29, 32 and 30 of 40 against 31, 27 and 22
-    # without (training seeds 0, 1 and 2; README).
+    # beside it; a robot that drifted 8 cm beside the bread sat there with its grasp open
+    # (docs/results.md, "Recovery labels").
     recovery_p: float = Field(0.5, ge=0.0, le=1.0)
     recovery_sigma_m: float = Field(0.02, ge=0.0)
     recovery_speed_mps: float = Field(0.10, gt=0.0)

@@ -6,10 +6,9 @@
 One plan encodes the observation once and integrates 20 Euler steps from a fixed noise: by
 default x0 = 0, the centre of the noise distribution; `noise_seed=N` draws it once at load time
 as the paper does (appendix G.3). A fixed draw is the same quantile of the policy's conditional
-distribution at every cycle, so it is a constant bias in closed loop: with seed 0, a cpu-small
-policy's chunk at the look-ahead step lay 1-4 cm off its sample mean per axis on training
-frames above the bread (16 draws: 1.5-2 cm spread), and the robot drifted sideways and stopped
-short of the bread; from x0 = 0 the plan matched the human motion and the arm went down to it.
+distribution at every cycle, so it is a constant bias in closed loop: the robot drifted
+sideways and stopped short of the bread, where from x0 = 0 the plan followed the human motion
+and the arm went down to it (docs/results.md, "Plans from x0 = 0").
 Positions are denormalised to REF metres, rotations decoded by
 normalise-then-Gram–Schmidt, and the grasp is the sampled grasp channel itself, in the {0, 1}
 space it was trained in; `closed` applies the 0.6 threshold to that same value.
