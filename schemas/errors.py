@@ -33,6 +33,11 @@ class StageError(HumanEgoError):
     """A stage cannot produce its artefact for this input; the flow reports it and goes on."""
 
 
+class StorageError(HumanEgoError):
+    """The registry database or a folder of the data dir cannot take the work: the server is
+    down, the disk is full, the mount is read-only. Not bad input: the run stops, nothing kept."""
+
+
 def first_validation_error(error: ValidationError) -> tuple[str, str, object]:
     """The first of pydantic's errors as (dotted field, message, input): what a one-line
     HumanEgoError names, instead of pydantic's multi-line dump. The field is "" for the whole

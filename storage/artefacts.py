@@ -23,7 +23,7 @@ from prefect.cache_policies import CachePolicy
 from prefect.context import TaskRunContext
 from pydantic import BaseModel
 
-from storage.location import LocalFolder, Location
+from storage.location import LocalFolder, Location, disk_faults
 from storage.settings import Settings, get_settings
 
 PREFECT_RECORD = "prefect_result.json"
@@ -106,16 +106,20 @@ class ArtefactStore:
     def write(self, stage: str, key: str) -> Iterator[Path]:
         """Yield an empty temporary folder; on success it becomes `path(stage, key)` at once.
 
-        On an exception the temporary folder is removed. When another writer finished the same
-        key first, its (identical, content-addressed) artefact is kept and ours is dropped.
+        On an exception the temporary folder is removed (a full or read-only disk then says so
+        in one line), so the next run starts the artefact afresh. When another writer finished
+        the same key first, its (identical, content-addressed) artefact is kept and ours dropped.
         """
         tmp = self.location.new_folder(stage, key)
+        what = f"artefact {self.location.url(stage, key)}"
         try:
-            yield tmp
+            with disk_faults(what, then="the half-written folder was removed"):
+                yield tmp
+                published = self.location.publish(tmp, stage, key)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
-        if not self.location.publish(tmp, stage, key):
+        if not published:
             shutil.rmtree(tmp, ignore_errors=True)
 
     def bind(self, task: Any) -> Any:

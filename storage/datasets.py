@@ -14,7 +14,8 @@ from __future__ import annotations
 import json
 import shutil
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -42,9 +43,8 @@ from schemas.constants import (
 from schemas.dataset import EPISODE_SCHEMA, FRAME_SCHEMA, DatasetInfo, FeatureInfo, check_schema
 from schemas.errors import HumanEgoError, NotFoundError
 from storage.artefacts import PREFECT_RECORD, artefact_key
-from storage.location import LocalFolder, Location
-from storage.registry import Registry
-from storage.registry.models import Dataset as DatasetRow
+from storage.location import LocalFolder, Location, disk_fault
+from storage.registry import DatasetRow, Registry
 from storage.settings import get_settings
 
 DATASET_VERSION = "1"
@@ -223,7 +223,11 @@ def _column(name: str, values: Any, n: int) -> pa.Array:
 
 
 class DatasetWriter:
-    """Stream episodes into a new dataset; nothing is visible under `datasets/` until `finish`."""
+    """Stream episodes into a new dataset; nothing is visible under `datasets/` until `finish`.
+
+    A write the disk refuses (full, read-only) removes the temporary folder and raises one
+    StorageError line, so nothing half-written is left and the next run writes it whole.
+    """
 
     def __init__(
         self,
@@ -236,10 +240,11 @@ class DatasetWriter:
         self.location = datasets if isinstance(datasets, Location) else LocalFolder(Path(datasets))
         self.dataset_id = dataset_id
         self.tmp = self.location.new_folder(dataset_id)
-        (self.tmp / "frames").mkdir()
+        self._part: pq.ParquetWriter | None = None
+        with self._disk_faults():
+            (self.tmp / "frames").mkdir()
         self.rows_per_part = rows_per_part
         self.rows_per_group = rows_per_group
-        self._part: pq.ParquetWriter | None = None
         self._part_rows = 0
         self._parts = 0
         self._episodes: list[dict[str, Any]] = []
@@ -274,7 +279,8 @@ class DatasetWriter:
             [_column(f.name, columns[f.name], n) for f in FRAME_SCHEMA], schema=FRAME_SCHEMA
         )
         self._update_stats(columns, n)
-        self._write_rows(table)
+        with self._disk_faults():
+            self._write_rows(table)
         duration_s = float((timestamp_ns[-1] - timestamp_ns[0]) * 1e-9)
         self._episodes.append(
             {
@@ -338,14 +344,10 @@ class DatasetWriter:
 
         Returns its local folder (the cached copy when the store is an object store).
         """
-        self._close_part()
         if not self._episodes:
             self.abort()
             raise HumanEgoError(f"dataset {self.dataset_id}: no episodes to write")
-        episodes = pa.Table.from_pylist(self._episodes, schema=EPISODE_SCHEMA)
-        pq.write_table(episodes, self.tmp / "episodes.parquet")
         stats = {name: s.result() for name, s in self._stats.items()}
-        (self.tmp / "stats.json").write_text(json.dumps(stats))
         info = DatasetInfo(
             id=self.dataset_id,
             task=task,
@@ -358,14 +360,39 @@ class DatasetWriter:
             created_at=datetime.now(UTC),
             features=FEATURES,
         )
-        (self.tmp / "dataset.json").write_text(info.model_dump_json(indent=2))
-        if not self.location.publish(self.tmp, self.dataset_id):
+        with self._disk_faults():
+            self._close_part()
+            episodes = pa.Table.from_pylist(self._episodes, schema=EPISODE_SCHEMA)
+            pq.write_table(episodes, self.tmp / "episodes.parquet")
+            (self.tmp / "stats.json").write_text(json.dumps(stats))
+            (self.tmp / "dataset.json").write_text(info.model_dump_json(indent=2))
+            published = self.location.publish(self.tmp, self.dataset_id)
+        if not published:
             self.abort()  # the same content-addressed dataset exists already: keep it
         return self.location.fetch(self.dataset_id)
 
     def abort(self) -> None:
-        self._close_part()
+        """Remove the temporary folder, also when the open part cannot close (a full disk)."""
+        part, self._part = self._part, None
+        if part is not None:
+            with suppress(OSError):  # its file goes with the folder
+                part.close()
         shutil.rmtree(self.tmp, ignore_errors=True)
+
+    @contextmanager
+    def _disk_faults(self) -> Iterator[None]:
+        try:
+            yield
+        except OSError as error:
+            fault = disk_fault(
+                error,
+                f"dataset {self.location.url(self.dataset_id)}",
+                then="the half-written folder was removed",
+            )
+            if fault is None:
+                raise
+            self.abort()
+            raise fault from error
 
     def __enter__(self) -> DatasetWriter:
         return self

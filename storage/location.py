@@ -17,12 +17,14 @@ import os
 import re
 import shutil
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from schemas.errors import NotFoundError
+from schemas.errors import NotFoundError, StorageError
 
 if TYPE_CHECKING:  # fsspec and Prefect load only for a URL data dir: a plain path stays lean
     from fsspec import AbstractFileSystem
@@ -30,6 +32,9 @@ if TYPE_CHECKING:  # fsspec and Prefect load only for a URL data dir: a plain pa
 
 COMPLETE = ".complete"  # an object store's folder is whole once this object exists
 _URL = re.compile(r"^(?P<protocol>[A-Za-z][A-Za-z0-9+.-]*)://(?P<rest>.*)$")
+# A write refused with one of these is the disk's fault, not the code's: the user frees space,
+# remounts or fixes the folder's owner, and runs again.
+_DISK_FAULTS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES})
 
 
 def is_url(data_dir: str) -> bool:
@@ -63,6 +68,27 @@ def check_data_dir(value: str) -> str:
     return value.rstrip("/")
 
 
+def disk_fault(error: OSError, what: str, then: str = "") -> StorageError | None:
+    """One line for a write the disk refused (full, over quota, read-only, not ours) naming
+    `what` was written, or None for any other OSError: a bug, which keeps its traceback."""
+    if error.errno not in _DISK_FAULTS:
+        return None
+    reason = os.strerror(error.errno).lower()
+    return StorageError(f"{what}: {reason}" + (f"; {then}" if then else ""))
+
+
+@contextmanager
+def disk_faults(what: str, then: str = "") -> Iterator[None]:
+    """Raise the block's disk faults as `disk_fault`'s one line."""
+    try:
+        yield
+    except OSError as error:
+        fault = disk_fault(error, what, then)
+        if fault is None:
+            raise
+        raise fault from error
+
+
 def absolute(data_dir: str) -> str:
     """The data dir as a child process in another working directory must see it."""
     return data_dir if is_url(data_dir) else str(Path(data_dir).resolve())
@@ -80,9 +106,14 @@ def _adopt(tmp: Path, final: Path) -> bool:
     return True
 
 
-def _new_folder(final: Path) -> Path:
-    final.parent.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(prefix=f".{final.name[:16]}.", suffix=".tmp", dir=final.parent))
+def _new_folder(final: Path, what: str) -> Path:
+    """The first write of every artefact, dataset and cached copy: a read-only mount or a full
+    disk says so here, in one line naming the folder."""
+    with disk_faults(f"{what} {final.parent}"):
+        final.parent.mkdir(parents=True, exist_ok=True)
+        return Path(
+            tempfile.mkdtemp(prefix=f".{final.name[:16]}.", suffix=".tmp", dir=final.parent)
+        )
 
 
 @dataclass(frozen=True)
@@ -96,7 +127,7 @@ class LocalFolder:
 
     def new_folder(self, *parts: str) -> Path:
         """An empty hidden folder beside `parts` (same filesystem: `publish` renames it)."""
-        return _new_folder(self.root.joinpath(*parts))
+        return _new_folder(self.root.joinpath(*parts), "data dir")
 
     def publish(self, folder: Path, *parts: str) -> bool:
         """Make `folder` appear whole at `parts`; False (folder untouched) if one is there."""
@@ -152,7 +183,7 @@ class RemoteFolder:
 
     def new_folder(self, *parts: str) -> Path:
         """An empty hidden folder in the cache; `publish` uploads it and keeps it as the copy."""
-        return _new_folder(self.cache.joinpath(*parts))
+        return _new_folder(self.cache.joinpath(*parts), "cache dir")
 
     def publish(self, folder: Path, *parts: str) -> bool:
         """Upload every file of `folder`, then the marker; False (folder untouched) if whole there.
@@ -251,7 +282,8 @@ def store_location(data_dir: str, name: str, cache_dir: Path) -> Location:
     """The store `name` (raw, artefacts, datasets) of a data dir that `check_data_dir` accepted."""
     if not is_url(data_dir):
         folder = Path(data_dir) / name
-        folder.mkdir(parents=True, exist_ok=True)
+        with disk_faults(f"data dir {data_dir}"):
+            folder.mkdir(parents=True, exist_ok=True)
         return LocalFolder(folder)
     # One cache per data dir: two buckets may hold different bytes under one key.
     digest = hashlib.sha256(data_dir.encode()).hexdigest()[:16]

@@ -21,7 +21,7 @@ from pydantic_settings import (
 )
 
 from schemas.errors import HumanEgoError, first_validation_error
-from storage.location import Location, check_data_dir, is_url, store_location
+from storage.location import Location, check_data_dir, disk_faults, is_url, store_location
 
 
 def _config_file() -> Path | None:
@@ -110,7 +110,8 @@ class Settings(BaseSettings):
     def path(self, name: str) -> Path:
         """A local subfolder (ingesting, quarantine, prefect, runs, evals), created."""
         folder = self.local_root / name
-        folder.mkdir(parents=True, exist_ok=True)
+        with disk_faults(f"data dir {self.local_root}"):
+            folder.mkdir(parents=True, exist_ok=True)
         return folder
 
     def store(self, name: str) -> Location:

@@ -28,6 +28,7 @@ from typing import Literal
 from pydantic import BaseModel
 
 from schemas.errors import InvalidRecordingError, UnknownTaskError
+from storage.location import disk_faults
 from storage.raw_store import (
     hash_upload,
     move_entry,
@@ -36,7 +37,7 @@ from storage.raw_store import (
     sanitise_name,
     write_json_atomic,
 )
-from storage.registry import Recording, Registry
+from storage.registry import RecordingRow, Registry
 from storage.registry.models import utc_now
 from storage.settings import Settings
 from tasks.recordings.validate import validate_recording
@@ -200,9 +201,10 @@ def check_kind(upload: Upload, staging: Path) -> Path:
 def claim(staging_root: Path, upload: Upload) -> Iterator[Path | None]:
     """Hold the upload's lock and yield its staging folder, or None if another ingest holds it."""
     folder = staging_root / upload.task
-    folder.mkdir(parents=True, exist_ok=True)
     lock_path = folder / f"{upload.key}.lock"
-    fd = os.open(lock_path, os.O_CREAT | os.O_RDWR, 0o644)
+    with disk_faults(f"data dir {staging_root}"):  # an ingest's first write: say a read-only one
+        folder.mkdir(parents=True, exist_ok=True)
+        fd = os.open(lock_path, os.O_CREAT | os.O_RDWR, 0o644)
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -288,7 +290,7 @@ def ingest_upload(upload: Upload, settings: Settings, registry: Registry) -> Ing
             _gather(locate(upload, staging), staging)
             return _reject(upload, staging, recording_id, error, settings, registry)
         raw = settings.store("raw")
-        row = Recording(
+        row = RecordingRow(
             id=recording_id,
             task=upload.task,
             status="accepted",
@@ -336,7 +338,7 @@ def _reject(
     }
     target = quarantine(staging, settings.path("quarantine"), upload.key, details)
     registry.save_recording(
-        Recording(
+        RecordingRow(
             id=recording_id,
             task=upload.task,
             status="rejected",
@@ -364,9 +366,9 @@ def reconcile(settings: Settings, registry: Registry) -> int:
     """Register stored or quarantined uploads that a killed run moved but did not register."""
     known = registry.recording_ids()
     raw = settings.store("raw")
-    columns = [c.key for c in Recording.__table__.columns if c.key != "created_at"]
+    columns = [c.key for c in RecordingRow.__table__.columns if c.key != "created_at"]
     rows = [  # a raw folder is named by its id: one listing, and only unknown ones are read
-        Recording(
+        RecordingRow(
             **{
                 k: v
                 for k, v in json.loads(raw.read_text(name, INGEST_JSON)).items()
@@ -381,7 +383,7 @@ def reconcile(settings: Settings, registry: Registry) -> int:
             continue
         details = json.loads((folder / "error.json").read_text())
         rows.append(
-            Recording(
+            RecordingRow(
                 id=details["id"],
                 task=details["task"],
                 status="rejected",

@@ -48,15 +48,13 @@ def _aria_entries(folder: Path, name: str = ARIA_UPLOAD_NAME) -> dict[str, Path]
 
 def _ingest_all(settings: Settings) -> list[IngestResult]:
     """What the flow does, without Prefect: every complete upload, one after another."""
-    registry = Registry.from_settings(settings)
-    uploads = discover_uploads(settings.inbox_dir, settings.path(STAGING))
-    results = [
-        ingest_upload(u, settings, registry)
-        for u in uploads
-        if is_complete(u, settings.upload_quiet_s)
-    ]
-    registry.close()
-    return results
+    with Registry.from_settings(settings) as registry:
+        uploads = discover_uploads(settings.inbox_dir, settings.path(STAGING))
+        return [
+            ingest_upload(u, settings, registry)
+            for u in uploads
+            if is_complete(u, settings.upload_quiet_s)
+        ]
 
 
 def _snapshot(root: Path) -> dict[str, bytes]:
@@ -72,9 +70,8 @@ def task_inbox(data_settings: Settings) -> Path:
 
 @pytest.fixture
 def registry_of(data_settings: Settings):
-    registry = Registry.from_settings(data_settings)
-    yield registry
-    registry.close()
+    with Registry.from_settings(data_settings) as registry:
+        yield registry
 
 
 # --- raw store ----------------------------------------------------------------------------------
@@ -442,9 +439,9 @@ _WORKER = textwrap.dedent(
     while not start.exists():
         time.sleep(0.005)
     settings = get_settings()
-    registry = Registry.from_settings(settings)
-    uploads = discover_uploads(settings.inbox_dir, settings.path(STAGING))
-    results = [ingest_upload(u, settings, registry).model_dump() for u in uploads]
+    with Registry.from_settings(settings) as registry:
+        uploads = discover_uploads(settings.inbox_dir, settings.path(STAGING))
+        results = [ingest_upload(u, settings, registry).model_dump() for u in uploads]
     print(json.dumps(results))
     """
 )
@@ -473,7 +470,8 @@ def test_two_ingest_processes_register_each_upload_exactly_once(
             f.write(" " * (i + 1))
     (task_inbox / "take0b.vrs").write_bytes((task_inbox / "take0.vrs").read_bytes())
     shutil.copytree(task_inbox / "mps_take0_vrs", task_inbox / "mps_take0b_vrs")  # a duplicate
-    registry = Registry.from_settings(Settings())  # migrated before the race, as `serve` does
+    with Registry.from_settings(Settings()):  # migrated before the race, as `serve` does
+        pass
     start = tmp_path / "go"
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     workers = [
@@ -497,7 +495,8 @@ def test_two_ingest_processes_register_each_upload_exactly_once(
     results = [r for out, _ in outputs for r in json.loads(out)]
     accepted = [r["name"] for r in results if r["outcome"] == "accepted"]
     assert sorted(accepted) == sorted({*accepted}) and len(accepted) == count
-    rows = registry.recordings()
+    with Registry.from_settings(Settings()) as registry:
+        rows = registry.recordings()
     assert len(rows) == count and all(r.status == "accepted" for r in rows)
     assert len(list((Path(data_settings.data_dir) / "raw").iterdir())) == count
     # One copy of the duplicated content stays in the inbox: the one processed second.
@@ -505,7 +504,6 @@ def test_two_ingest_processes_register_each_upload_exactly_once(
     assert left in (["mps_take0_vrs", "take0.vrs"], ["mps_take0b_vrs", "take0b.vrs"])
     duplicates = {r["name"] for r in results if r["outcome"] == "duplicate"}
     assert [f"{name}.vrs" for name in duplicates] == left[1:]
-    registry.close()
 
 
 # --- flow and command line ----------------------------------------------------------------------
@@ -575,10 +573,9 @@ def test_two_humanego_ingest_commands_at_once_register_each_upload_once(
     ]
     outputs = [run.communicate(timeout=540) for run in runs]
     assert [run.returncode for run in runs] == [0, 0], [err[-2000:] for _, err in outputs]
-    registry = Registry.from_settings(data_settings)
-    assert len(registry.recordings(status="accepted")) == 3
+    with Registry.from_settings(data_settings) as registry:
+        assert len(registry.recordings(status="accepted")) == 3
     assert list(task_inbox.iterdir()) == []
-    registry.close()
 
 
 def test_cli_refuses_an_inbox_that_does_not_exist(data_settings: Settings, tmp_path: Path) -> None:

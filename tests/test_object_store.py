@@ -33,12 +33,13 @@ from storage.registry import Registry
 from storage.settings import get_settings
 from tasks.recordings import open_recording
 settings = get_settings()
-registry = Registry.from_settings(settings)
-dataset = open_registered_dataset(registry, {dataset_id!r})
+with Registry.from_settings(settings) as registry:
+    dataset = open_registered_dataset(registry, {dataset_id!r})
+    rows = registry.recordings()
 images = dataset.frames.to_table(columns=["observation.image"]).column(0).to_pylist()
 recordings = {{
     r.id: open_recording(settings.store("raw").local_path(r.raw_path)).metadata.num_frames
-    for r in registry.recordings()
+    for r in rows
 }}
 print(json.dumps({{
     "path": str(dataset.path),
@@ -104,9 +105,8 @@ def test_ingest_and_preprocess_on_s3_and_a_second_machine_reads_the_dataset_back
     monkeypatch.setenv("HUMANEGO_CACHE_DIR", str(tmp_path / "cache-b"))
     again = preprocess(task="serve_bread")
     assert again.dataset_id == summary.dataset_id
-    registry = Registry.from_settings(get_settings())
-    dataset = open_registered_dataset(registry, summary.dataset_id)
-    registry.close()
+    with Registry.from_settings(get_settings()) as registry:
+        dataset = open_registered_dataset(registry, summary.dataset_id)
     assert dataset.path.is_relative_to(tmp_path / "cache-b")
     expected = _images_sha256(dataset)
 
@@ -124,7 +124,6 @@ def test_ingest_and_preprocess_on_s3_and_a_second_machine_reads_the_dataset_back
     assert read["frames"] == summary.frames
     assert read["images_sha256"] == expected
     # The raw recordings too: downloaded into the fresh cache and opened by the reader.
-    registry = Registry.from_settings(get_settings())
-    assert read["recording_frames"] == {r.id: r.frames for r in registry.recordings()}
-    registry.close()
+    with Registry.from_settings(get_settings()) as registry:
+        assert read["recording_frames"] == {r.id: r.frames for r in registry.recordings()}
     assert all(any((tmp_path / "cache-c").glob(f"*/raw/{rid}/*")) for rid in ids)

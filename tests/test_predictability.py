@@ -77,10 +77,9 @@ def test_floor_is_wide_before_the_reach_and_near_zero_in_the_final_hold() -> Non
 def test_bench_takes_its_own_options_and_refuses_a_dataset_of_real_recordings(
     data_settings: Settings, small_dataset: Path, capfd: pytest.CaptureFixture[str]
 ) -> None:
-    registry = Registry.from_settings(data_settings)
     dataset = open_dataset(small_dataset)
-    register_dataset(registry, dataset)
-    registry.close()
+    with Registry.from_settings(data_settings) as registry:
+        register_dataset(registry, dataset)
     result = CliRunner().invoke(app, ["bench", "chunk_floor", "--dataset", dataset.info.id])
     assert result.exit_code == 1
     # The fixture's episodes have no upload in the registry, so none can be rescripted.

@@ -23,8 +23,7 @@ from schemas.errors import HumanEgoError, NotFoundError
 from schemas.geometry import invert_T, make_T
 from schemas.task_specs import SERVE_BREAD
 from storage.datasets import open_dataset, register_dataset, registered_datasets
-from storage.registry import Registry
-from storage.registry.models import Recording
+from storage.registry import RecordingRow, Registry
 from tasks import pipeline
 from tasks.dataset import (
     RowParams,
@@ -234,22 +233,21 @@ def test_split_by_recording_is_deterministic_and_has_a_validation_recording():
 
 def _register(settings, upload, task: str = "serve_bread") -> str:
     recording_id = hashlib.sha256(str(upload).encode()).hexdigest()
-    registry = Registry.from_settings(settings)
-    registry.save_recording(
-        Recording(
-            id=recording_id,
-            task=task,
-            status="accepted",
-            kind="frames",
-            device="test",
-            frames=None,
-            duration_s=None,
-            error=None,
-            original_name=upload.name,
-            raw_path=str(upload),
+    with Registry.from_settings(settings) as registry:
+        registry.save_recording(
+            RecordingRow(
+                id=recording_id,
+                task=task,
+                status="accepted",
+                kind="frames",
+                device="test",
+                frames=None,
+                duration_s=None,
+                error=None,
+                original_name=upload.name,
+                raw_path=str(upload),
+            )
         )
-    )
-    registry.close()
     return recording_id
 
 
@@ -360,9 +358,8 @@ def test_flow_second_run_is_all_cache_hits_and_a_retarget_change_reruns_only_lat
     assert states["rows"].count("Completed") == 1 and states["visual"].count("Completed") == 1
     assert states["dataset"] == ["Completed"]
     assert third.result().dataset_id != summary.dataset_id
-    registry = Registry.from_settings(data_settings)
-    assert len(registered_datasets(registry, task="serve_bread")) == 2
-    registry.close()
+    with Registry.from_settings(data_settings) as registry:
+        assert len(registered_datasets(registry, task="serve_bread")) == 2
 
 
 # --- the command line ---------------------------------------------------------------------------
@@ -389,9 +386,8 @@ def test_cli_datasets_lists_registered_datasets_as_json(data_settings, tmp_path)
     from tests.test_datasets import _write
 
     path, _ = _write(tmp_path)
-    registry = Registry.from_settings(data_settings)
-    register_dataset(registry, open_dataset(path))
-    registry.close()
+    with Registry.from_settings(data_settings) as registry:
+        register_dataset(registry, open_dataset(path))
     result = CliRunner().invoke(app, ["datasets", "--json"])
     assert result.exit_code == 0
     rows = json.loads(result.stdout)

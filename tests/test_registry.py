@@ -2,18 +2,20 @@
 
 from __future__ import annotations
 
+import socket
 from pathlib import Path
 
 import pytest
 from sqlalchemy import create_engine, inspect, select, text
 from sqlalchemy.exc import IntegrityError
 
-from storage.registry import Recording, Registry
+from schemas.errors import StorageError
+from storage.registry import RecordingRow, Registry
 from storage.registry.db import MIGRATIONS_DIR, alembic_config
 from storage.settings import Settings
 
 
-def _recording(recording_id: str = "a" * 64, **fields: object) -> Recording:
+def _recording(recording_id: str = "a" * 64, **fields: object) -> RecordingRow:
     values: dict[str, object] = {
         "task": "serve_bread",
         "status": "accepted",
@@ -25,7 +27,7 @@ def _recording(recording_id: str = "a" * 64, **fields: object) -> Recording:
         "original_name": "recording",
         "raw_path": f"/data/raw/{recording_id}/recording.vrs",
     }
-    return Recording(id=recording_id, **(values | fields))
+    return RecordingRow(id=recording_id, **(values | fields))
 
 
 def _head() -> str:
@@ -49,10 +51,11 @@ def test_migration_chain_starts_at_0001_recordings() -> None:
 
 def test_reopening_a_migrated_database_keeps_its_rows(tmp_path: Path) -> None:
     url = f"sqlite:///{tmp_path / 'r.db'}"
-    Registry(url).save_recording(_recording())
-    again = Registry(url)
-    assert again.revision() == _head()
-    assert again.recording_ids() == {"a" * 64}
+    with Registry(url) as registry:
+        registry.save_recording(_recording())
+    with Registry(url) as again:
+        assert again.revision() == _head()
+        assert again.recording_ids() == {"a" * 64}
 
 
 def test_evaluations_from_before_migration_0006_read_back_without_settings(
@@ -73,9 +76,8 @@ def test_evaluations_from_before_migration_0006_read_back_without_settings(
             )
         )
     engine.dispose()
-    registry = Registry(url)
-    (row,) = evaluations(registry)
-    registry.close()
+    with Registry(url) as registry:
+        (row,) = evaluations(registry)
     assert (row.id, row.successes, row.settings) == ("eval-old", 1, None)
 
 
@@ -147,21 +149,56 @@ def test_sqlite_registry_runs_in_wal_mode(sqlite_registry: Registry) -> None:
 
 
 def test_default_registry_is_sqlite_in_the_data_dir(data_settings: Settings) -> None:
-    registry = Registry.from_settings(data_settings)
-    assert registry.engine.dialect.name == "sqlite"
+    with Registry.from_settings(data_settings) as registry:
+        assert registry.engine.dialect.name == "sqlite"
     assert (data_settings.local_root / "registry.db").exists()
+
+
+def test_registry_disposes_of_its_connections_at_the_end_of_a_with_block(tmp_path: Path) -> None:
+    with Registry(f"sqlite:///{tmp_path / 'r.db'}") as registry:
+        registry.save_recording(_recording())
+        assert registry.engine.pool.checkedin() == 1
+    assert registry.engine.pool.checkedin() == 0
+
+
+def _closed_port() -> int:
+    """A local TCP port nobody listens on (bound, read and let go)."""
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def test_unreachable_database_is_one_line_naming_the_url_without_its_password() -> None:
+    port = _closed_port()
+    with pytest.raises(StorageError) as raised:
+        Registry(f"postgresql://humanego:s3cret-pw@127.0.0.1:{port}/humanego")
+    assert str(raised.value) == (
+        f"registry postgresql+psycopg://humanego:***@127.0.0.1:{port}/humanego: cannot connect "
+        "(connection refused); is the server running on that host and accepting TCP/IP "
+        "connections?"
+    )
+    assert "s3cret" not in str(raised.value)
+
+
+@pytest.mark.postgres
+def test_missing_postgresql_database_is_one_line_naming_it(postgres_url: str) -> None:
+    url = postgres_url.rsplit("/", 1)[0] + "/no_such_db"
+    with pytest.raises(StorageError) as raised:
+        Registry(url)
+    assert str(raised.value) == (
+        f'registry {url}: cannot connect (database "no_such_db" does not exist)'
+    )
 
 
 def test_database_url_setting_selects_postgresql(
     postgres_url: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.setenv("HUMANEGO_DATABASE_URL", postgres_url.replace("+psycopg", ""))
-    registry = Registry.from_settings(Settings())
-    assert registry.engine.dialect.name == "postgresql"
-    assert registry.engine.dialect.driver == "psycopg"
-    with registry.transaction() as session:
-        assert list(session.scalars(select(Recording))) == []
-    registry.close()
+    with Registry.from_settings(Settings()) as registry:
+        assert registry.engine.dialect.name == "postgresql"
+        assert registry.engine.dialect.driver == "psycopg"
+        with registry.transaction() as session:
+            assert list(session.scalars(select(RecordingRow))) == []
 
 
 _OPENER = """
@@ -171,7 +208,8 @@ from storage.registry import Registry
 Path(sys.argv[2]).touch()
 while not Path(sys.argv[3]).exists():
     time.sleep(0.002)
-print(Registry(sys.argv[1]).revision())
+with Registry(sys.argv[1]) as registry:
+    print(registry.revision())
 """
 
 

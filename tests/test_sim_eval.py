@@ -498,16 +498,15 @@ def test_evals_command_prints_the_registered_evaluations_as_json(data_settings):
     from storage.registry import Registry
     from storage.registry.models import Evaluation
 
-    registry = Registry.from_settings(data_settings)
-    save_evaluation(
-        registry,
-        Evaluation(
-            id="eval-x", run_id="run-1", policy="trained", task="serve_bread",
-            condition="lighting", seeds=[0], trials_detail=[], trials=1, successes=1,
-            success_rate=1.0, ci_low=0.2, ci_high=1.0, failures={}, out_dir="/x",
-        ),
-    )  # fmt: skip
-    registry.close()
+    with Registry.from_settings(data_settings) as registry:
+        save_evaluation(
+            registry,
+            Evaluation(
+                id="eval-x", run_id="run-1", policy="trained", task="serve_bread",
+                condition="lighting", seeds=[0], trials_detail=[], trials=1, successes=1,
+                success_rate=1.0, ci_low=0.2, ci_high=1.0, failures={}, out_dir="/x",
+            ),
+        )  # fmt: skip
     result = CliRunner().invoke(app, ["evals", "--json"])
     assert result.exit_code == 0, result.output
     (row,) = json.loads(result.stdout)
@@ -530,9 +529,8 @@ def test_evaluate_flow_registers_one_oracle_evaluation(prefect_harness, data_set
         frontend=frontend,
     )  # fmt: skip
     assert row["trials"] == 1 and row["successes"] == 1 and row["run_id"] == "oracle"
-    registry = Registry.from_settings(data_settings)
-    (stored,) = evaluations(registry)
-    registry.close()
+    with Registry.from_settings(data_settings) as registry:
+        (stored,) = evaluations(registry)
     detail = stored.as_row()["trials_detail"][0]
     assert detail["success"] and read_log(Path(detail["mcap"]))["/outcome"]
     # The row says what the trials ran with, so runs with other controllers stay apart.

@@ -8,19 +8,23 @@ two processes opening a fresh database do not both create the tables.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from types import TracebackType
 from typing import Any
 
 from alembic import command
 from alembic.config import Config
-from sqlalchemy import Engine, create_engine, event, select, text
+from sqlalchemy import Connection, Engine, create_engine, event, select, text
 from sqlalchemy.engine import make_url
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
-from storage.registry.models import Recording
+from schemas.errors import StorageError
+from storage.location import disk_faults
+from storage.registry.models import RecordingRow
 from storage.settings import Settings
 
 MIGRATIONS_DIR = Path(__file__).resolve().parents[1] / "migrations"
@@ -64,32 +68,81 @@ def _sqlite_engine(url: str) -> Engine:
     return engine
 
 
+def _connect_failure(url: str, error: OperationalError) -> StorageError:
+    """The driver's reason in one line: libpq's "connection to server at ... failed: Connection
+    refused" and its hint line become "connection refused; is the server running ...?"."""
+    lines = [line.strip() for line in str(error.orig).splitlines() if line.strip()]
+    reason = lines[0].rpartition("failed: ")[2].removeprefix("FATAL:").strip() if lines else ""
+    sqlite = make_url(url).get_backend_name() == "sqlite"
+    message = f"registry {url}: cannot {'open' if sqlite else 'connect'} ({_lower(reason)})"
+    hints = [_lower(hint) for hint in lines[1:]]
+    database = make_url(url).database
+    if sqlite and database and database != ":memory:":
+        folder = Path(database).parent
+        if folder.is_dir() and os.statvfs(folder).f_flag & os.ST_RDONLY:
+            hints.append(f"{folder}: read-only file system")  # SQLite says only "unable to open"
+    return StorageError("; ".join([message, *hints]))
+
+
+def _lower(sentence: str) -> str:
+    return sentence[:1].lower() + sentence[1:]
+
+
 class Registry:
-    """The run registry; `Registry(url)` migrates the database to the newest revision."""
+    """The run registry; `Registry(url)` migrates the database to the newest revision.
+
+    Use it as `with Registry.from_settings(settings) as registry:`, which disposes of its
+    connections at the end of the block. A database that cannot be reached is one
+    StorageError line naming the URL, its password hidden.
+    """
 
     def __init__(self, url: str) -> None:
         self.url = normalise_url(url)
+        self.shown_url = make_url(self.url).render_as_string(hide_password=True)
         if make_url(self.url).get_backend_name() == "sqlite":
             database = make_url(self.url).database
             if database and database != ":memory:":
-                Path(database).parent.mkdir(parents=True, exist_ok=True)
+                with disk_faults(f"registry {self.shown_url}"):
+                    Path(database).parent.mkdir(parents=True, exist_ok=True)
             self.engine = _sqlite_engine(self.url)
         else:
             self.engine = create_engine(self.url, pool_pre_ping=True)
         self._sessions = sessionmaker(self.engine, expire_on_commit=False)
-        self.upgrade()
+        try:
+            self.upgrade()
+        except BaseException:
+            self.close()
+            raise
 
     @classmethod
     def from_settings(cls, settings: Settings) -> Registry:
         return cls(settings.registry_url)
 
+    def __enter__(self) -> Registry:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        traceback: TracebackType | None,
+    ) -> None:
+        self.close()
+
     def __reduce__(self) -> tuple[type[Registry], tuple[str]]:
         """Pickled as its URL: a Dask or Ray worker process opens its own engine."""
         return (Registry, (self.url,))
 
+    def _connect(self) -> Connection:
+        """A connection, or the one line that says why the database cannot be reached."""
+        try:
+            return self.engine.connect()
+        except OperationalError as error:
+            raise _connect_failure(self.shown_url, error) from error
+
     def upgrade(self, revision: str = "head") -> None:
         config = alembic_config()
-        with self.engine.begin() as connection:
+        with self._connect() as connection, connection.begin():
             if connection.dialect.name == "postgresql":
                 connection.execute(
                     text("SELECT pg_advisory_xact_lock(:key)"), {"key": _MIGRATION_LOCK_KEY}
@@ -109,29 +162,30 @@ class Registry:
             yield session
 
     def close(self) -> None:
+        """Dispose of the engine's connections (what the end of a `with` block does)."""
         self.engine.dispose()
 
     # --- recordings -------------------------------------------------------------------------
 
-    def recording(self, recording_id: str) -> Recording | None:
+    def recording(self, recording_id: str) -> RecordingRow | None:
         with self.transaction() as session:
-            return session.get(Recording, recording_id)
+            return session.get(RecordingRow, recording_id)
 
-    def recordings(self, task: str | None = None, status: str | None = None) -> list[Recording]:
+    def recordings(self, task: str | None = None, status: str | None = None) -> list[RecordingRow]:
         """Recordings oldest first, optionally of one task and/or status."""
-        query = select(Recording).order_by(Recording.created_at, Recording.id)
+        query = select(RecordingRow).order_by(RecordingRow.created_at, RecordingRow.id)
         if task is not None:
-            query = query.where(Recording.task == task)
+            query = query.where(RecordingRow.task == task)
         if status is not None:
-            query = query.where(Recording.status == status)
+            query = query.where(RecordingRow.status == status)
         with self.transaction() as session:
             return list(session.scalars(query))
 
     def recording_ids(self) -> set[str]:
         with self.transaction() as session:
-            return set(session.scalars(select(Recording.id)))
+            return set(session.scalars(select(RecordingRow.id)))
 
-    def save_recording(self, recording: Recording) -> bool:
+    def save_recording(self, recording: RecordingRow) -> bool:
         """Insert or update one recording row; False (and no write) where that would turn an
         accepted recording into a rejection (the same content failed under another name)."""
         try:
@@ -141,9 +195,9 @@ class Registry:
             # SQLite serialises writers): the second try sees its row.
             return self._save_recording(recording)
 
-    def _save_recording(self, recording: Recording) -> bool:
+    def _save_recording(self, recording: RecordingRow) -> bool:
         with self.transaction() as session:
-            existing = session.get(Recording, recording.id, with_for_update=True)
+            existing = session.get(RecordingRow, recording.id, with_for_update=True)
             if existing is not None and existing.status == "accepted" != recording.status:
                 return False
             session.merge(recording)

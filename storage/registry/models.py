@@ -2,6 +2,9 @@
 
 Later areas append their models to this file and add the matching migration in
 `storage/migrations/versions/` (0002_datasets, 0003_training_runs, 0004_evaluations).
+A row class whose table has a domain type of the same name is called `...Row`
+(`RecordingRow` beside `schemas.recording.Recording`, `DatasetRow` beside
+`storage.datasets.Dataset`), so that one name never means two things.
 """
 
 from __future__ import annotations
@@ -39,7 +42,7 @@ class Base(DeclarativeBase):
     pass
 
 
-class Recording(Base):
+class RecordingRow(Base):
     """One upload, keyed by its content sha256; a rejected one says why in `error`."""
 
     __tablename__ = "recordings"
@@ -77,7 +80,7 @@ class Recording(Base):
         }
 
 
-class Dataset(Base):
+class DatasetRow(Base):
     """One built Parquet dataset (DESIGN.md 4.5), content-addressed by its stage keys."""
 
     __tablename__ = "datasets"
