@@ -16,4 +16,5 @@ pytest_plugins = [
     "tests.fixtures.objects",
     "tests.fixtures.hands",
     "tests.fixtures.object_store",
+    "tests.fixtures.disk",
 ]

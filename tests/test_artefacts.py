@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import errno
+import os
 import uuid
 
 import pytest
 from prefect import flow, task
 from pydantic import BaseModel
 
+from schemas.errors import StorageError
 from storage.artefacts import PREFECT_RECORD, ArtefactStore, StageSpec, artefact_key
 from storage.location import RemoteFolder
 
@@ -62,6 +65,29 @@ def test_failed_write_leaves_nothing(tmp_path):
         raise KeyboardInterrupt
     assert not store.exists("s", "k")
     assert list((tmp_path / "s").iterdir()) == []
+
+
+def test_full_disk_mid_artefact_leaves_nothing_and_a_rerun_completes(tmp_path):
+    store = ArtefactStore(tmp_path)
+    with pytest.raises(StorageError) as raised, store.write("s", "k") as tmp:
+        (tmp / "half.bin").write_bytes(b"x")
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    assert str(raised.value) == (
+        f"artefact {(tmp_path / 's' / 'k').resolve()}: no space left on device; "
+        "the half-written folder was removed"
+    )
+    assert list((tmp_path / "s").iterdir()) == []
+    with store.write("s", "k") as tmp:
+        (tmp / "whole.bin").write_bytes(b"x")
+    assert [p.name for p in store.path("s", "k").iterdir()] == ["whole.bin"]
+
+
+def test_artefact_on_a_read_only_data_dir_is_one_line_naming_the_folder(tmp_path, read_only_under):
+    store = ArtefactStore(tmp_path / "artefacts")
+    read_only_under(tmp_path)
+    with pytest.raises(StorageError) as raised, store.write("s", "k"):
+        pass
+    assert str(raised.value) == f"data dir {tmp_path / 'artefacts' / 's'}: read-only file system"
 
 
 def test_concurrent_writers_of_a_key_keep_the_first_finished(tmp_path):

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import errno
 import json
+import os
 import uuid
+from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from pydantic import BaseModel
@@ -18,7 +22,7 @@ from schemas.constants import (
     POSE9,
     TOKEN_DIM,
 )
-from schemas.errors import HumanEgoError, NotFoundError
+from schemas.errors import HumanEgoError, NotFoundError, StorageError
 from storage.datasets import (
     DatasetWriter,
     EpisodeMeta,
@@ -29,7 +33,7 @@ from storage.datasets import (
     register_dataset,
     registered_datasets,
 )
-from storage.settings import get_settings
+from storage.settings import Settings, get_settings
 
 
 def _episode_frames(n: int, rng: np.random.Generator, right_only: bool = True) -> dict:
@@ -201,3 +205,63 @@ def test_registered_dataset_round_trips_through_the_registry(tmp_path, sqlite_re
     assert open_registered_dataset(sqlite_registry, "ds-1").info.num_frames == 160
     with pytest.raises(NotFoundError, match="dataset 'nope': not in the registry"):
         open_registered_dataset(sqlite_registry, "nope")
+
+
+def _enospc(*_: object, **__: object) -> None:
+    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+
+def _full_after_rows(monkeypatch: pytest.MonkeyPatch, rows: int) -> None:
+    """Frame parts take `rows` rows, then the disk is full; a part then cannot close either."""
+    write_table, written = pq.ParquetWriter.write_table, [0]
+
+    def write_until_full(self: pq.ParquetWriter, table: pa.Table, **kwargs: object) -> None:
+        if written[0] + table.num_rows > rows:
+            monkeypatch.setattr(pq.ParquetWriter, "close", _enospc)
+            _enospc()
+        written[0] += table.num_rows
+        write_table(self, table, **kwargs)
+
+    monkeypatch.setattr(pq.ParquetWriter, "write_table", write_until_full)
+
+
+@pytest.mark.parametrize(
+    "fill",
+    [
+        pytest.param(lambda m: _full_after_rows(m, 100), id="frames"),
+        pytest.param(lambda m: m.setattr(pq, "write_table", _enospc), id="episodes"),
+        pytest.param(lambda m: m.setattr(Path, "write_text", _enospc), id="metadata"),
+    ],
+)
+def test_full_disk_mid_dataset_leaves_no_folder_or_row_and_a_rerun_completes(
+    fill, tmp_path, sqlite_registry, monkeypatch
+):
+    def build_and_register() -> None:  # what the preprocess flow does: write, then register
+        path, _ = _write(tmp_path)
+        register_dataset(sqlite_registry, open_dataset(path))
+
+    with monkeypatch.context() as full_disk:
+        fill(full_disk)
+        with pytest.raises(StorageError) as raised:
+            build_and_register()
+    assert str(raised.value) == (
+        f"dataset {(tmp_path / 'datasets' / 'ds-1').resolve()}: no space left on device; "
+        "the half-written folder was removed"
+    )
+    assert list((tmp_path / "datasets").iterdir()) == []
+    assert registered_datasets(sqlite_registry) == []
+    build_and_register()
+    assert [p.name for p in (tmp_path / "datasets").iterdir()] == ["ds-1"]
+    assert [r.frames for r in registered_datasets(sqlite_registry)] == [160]
+
+
+def test_dataset_on_a_read_only_data_dir_is_one_line_naming_the_folder(
+    tmp_path, monkeypatch, read_only_under
+):
+    settings = Settings(data_dir=str(tmp_path / "data"))
+    store = settings.store("datasets")
+    read_only_under(tmp_path / "data")
+    with pytest.raises(StorageError) as raised, DatasetWriter(store, "ds-1"):
+        pass
+    assert str(raised.value) == f"data dir {store.root}: read-only file system"
+    assert list(store.root.iterdir()) == []

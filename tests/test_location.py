@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from schemas.errors import HumanEgoError, NotFoundError
+from schemas.errors import HumanEgoError, NotFoundError, StorageError
 from storage.location import COMPLETE, LocalFolder, RemoteFolder
 from storage.settings import Settings, load_settings
 
@@ -163,6 +163,17 @@ def test_url_data_dir_with_the_default_sqlite_registry_is_one_line(
     )
     explicit = Settings(data_dir="s3://bucket/lab", database_url="postgresql+psycopg://u@db/h")
     assert explicit.registry_url == "postgresql+psycopg://u@db/h"
+
+
+def test_first_write_to_a_read_only_data_dir_is_one_line_naming_it(
+    tmp_path: Path, read_only_under
+) -> None:
+    settings = Settings(data_dir=str(tmp_path / "d"))
+    read_only_under(tmp_path)
+    for first_write in (lambda: settings.store("raw"), lambda: settings.path("ingesting")):
+        with pytest.raises(StorageError) as error:
+            first_write()
+        assert str(error.value) == f"data dir {tmp_path / 'd'}: read-only file system"
 
 
 def test_s3_publish_and_fetch_through_a_local_server(s3_data_dir: str, tmp_path: Path) -> None:
