@@ -4,7 +4,7 @@ synthetic demonstrator's next 50 frames, against a trained run's held-out error.
 The floor (sim_eval/predictability.py) is estimated at the validation frames the offline
 metrics use, on the demonstrations rescripted from the uploads' names, at each kernel radius
 of `FloorParams.radii`. With `--run`, the run's EMA policy is evaluated on the frames each
-radius covers, as the offline metrics evaluate it (tasks/policy/train.py `evaluate_policy`).
+radius covers, as the offline metrics evaluate it (tasks/policy/train.py `offline_metrics`).
 The bench prints both floors, the run's errors over the same frames and their ratios, and the
 issue's 2 cm target against the sampler floor.
 
@@ -33,6 +33,7 @@ def main() -> None:
 def _bench() -> None:
     import torch
 
+    from schemas.constants import CHUNK_SIZE
     from sim_eval.predictability import FloorParams, chunk_floor
     from sim_eval.synth import SynthParams, upload_episode_seed
     from storage.datasets import open_registered_dataset
@@ -40,9 +41,9 @@ def _bench() -> None:
     from storage.settings import get_settings
     from storage.training_runs import training_run
     from tasks.policy.config import PolicyConfig
-    from tasks.policy.data import CHUNK_SIZE, load_policy_data, validation_frames
+    from tasks.policy.data import load_policy_data, validation_frames
     from tasks.policy.inference import Policy
-    from tasks.policy.train import evaluate_policy
+    from tasks.policy.train import offline_metrics
 
     parser = argparse.ArgumentParser(prog="humanego bench chunk_floor", description=__doc__)
     parser.add_argument("--run", help="a training run: its dataset and EMA policy")
@@ -102,7 +103,7 @@ def _bench() -> None:
         covered = np.isfinite(mean[r])
         run_mm = {}
         if policy is not None and covered.any():
-            run_mm = evaluate_policy(
+            run_mm = offline_metrics(
                 policy.model, data, policy.norm, rows[covered], policy.config, torch.device("cpu")
             )
         print(f"radius {radius}: {covered.sum()} frames covered")

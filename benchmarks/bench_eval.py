@@ -31,9 +31,9 @@ def _cpu_small_agent():
 
     from sim_eval.evaluate import EvalParams, TrainedAgent
     from tasks.policy.config import resolve_config
-    from tasks.policy.data import Normalizer
     from tasks.policy.inference import Policy
     from tasks.policy.model import PolicyModel
+    from tasks.policy.processor import Normalizer
 
     threads = EvalParams().torch_threads
     if threads:

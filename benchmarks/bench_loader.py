@@ -19,7 +19,8 @@ def loader_samples_per_s(
     """Samples per wall second and per CPU second of this process (the whole cost when
     `workers` is 0), over `batches` batches after one warm-up batch."""
     from tasks.policy.config import AugmentConfig, resolve_config
-    from tasks.policy.data import EpochBatches, Normalizer, load_policy_data, make_loader
+    from tasks.policy.data import EpochBatches, load_policy_data, make_loader
+    from tasks.policy.processor import Normalizer
 
     data = load_policy_data(dataset)
     norm = Normalizer.for_data(data, resolve_config("cpu-small").model.relative_positions)

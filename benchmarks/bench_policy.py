@@ -28,6 +28,7 @@ def plan_latencies(
     profile: str, batch: dict[str, torch.Tensor], repeats: int
 ) -> tuple[float, float]:
     """(reuse, re-encode) seconds of one 20-step plan for one observation."""
+    from schemas.constants import ACTION_DIM, CHUNK_SIZE
     from tasks.policy.config import resolve_config
     from tasks.policy.flow_matching import sample_chunk
     from tasks.policy.model import PolicyModel
@@ -35,7 +36,7 @@ def plan_latencies(
     cfg = resolve_config(profile)
     model = PolicyModel(cfg.model).eval()
     obs = {k: v[:1] for k, v in batch.items()}
-    x0 = torch.randn(1, 50, 20)
+    x0 = torch.randn(1, CHUNK_SIZE, ACTION_DIM)
     steps = cfg.train.euler_steps
 
     @torch.no_grad()
@@ -74,7 +75,8 @@ def train_samples_per_s(batch: dict[str, torch.Tensor], steps: int = 10) -> floa
 def main() -> None:
     from benchmarks.bench_loader import loader_samples_per_s
     from tasks.policy.config import AugmentConfig, resolve_config
-    from tasks.policy.data import Normalizer, load_policy_data, make_batch
+    from tasks.policy.data import load_policy_data, make_batch
+    from tasks.policy.processor import Normalizer
     from tests.fixtures.datasets import write_synthetic_dataset
 
     torch.set_num_threads(1)  # the cpu-small setting (see tasks/policy/config.py)

@@ -31,6 +31,8 @@ class EntityType(IntEnum):
 
 
 POSE9 = 9  # normalised translation (3) + 6D rotation (6)
+POSE9_POS = slice(0, 3)  # within a pose-9 block (token or action): the translation ...
+POSE9_ROT6D = slice(3, 9)  # ... then the 6D rotation's two columns
 TOKEN_DIM = 1 + 3 * POSE9 + 1  # 29: [type | REF_T_E | E_T_LH | E_T_RH | g]
 TOKEN_TYPE = slice(0, 1)
 TOKEN_REF_T_E = slice(1, 10)
@@ -40,6 +42,8 @@ TOKEN_GRASP = slice(28, 29)
 OBJECT_GRASP_SENTINEL = -1.0  # the grasp float of an object token
 MAX_OBJECTS = 6
 MAX_ENTITIES = 2 + MAX_OBJECTS  # hands first, then anchor, then other objects, then padding
+HAND_ENTITIES = slice(LEFT, RIGHT + 1)  # the hand tokens' rows of the entity axis
+ANCHOR_SLOT = 0  # observation.object_poses / object_mask: the anchor first (DESIGN.md 4.5)
 # Token translations are divided by this length so that they are O(1) (metres / 0.5 m).
 TOKEN_TRANSLATION_SCALE_M = 0.5
 
@@ -51,6 +55,7 @@ ACTION_ROT = (slice(3, 9), slice(13, 19))
 ACTION_GRASP = (9, 19)
 CHUNK_SIZE = 50  # K, the prediction horizon (appendix I)
 NUM_TRACE_KEYPOINTS = 3  # left gripper, right gripper, anchor object (normalised image coords)
+TRACE_ANCHOR = 2  # the anchor object's keypoint, after the grippers (LEFT, RIGHT)
 
 # --- Images ------------------------------------------------------------------------------------
 POLICY_IMAGE_HEIGHT = 240

@@ -11,17 +11,16 @@ from schemas.constants import CHUNK_SIZE
 from schemas.geometry import matrix_from_rot6d
 from tasks.policy.config import AugmentConfig
 from tasks.policy.data import (
-    POS_DIMS,
     EpochBatches,
-    Normalizer,
     crop_image,
     crop_points,
-    hand_positions,
     load_policy_data,
     make_batch,
     make_loader,
     random_crop_box,
 )
+from tasks.policy.features import POS_DIMS
+from tasks.policy.processor import Normalizer, hand_positions
 
 # The augmentations that blur a batch's geometry; a test of one other augmentation turns them off.
 NO_TARGET_OR_STATE_NOISE = {
@@ -51,7 +50,7 @@ def test_chunks_are_the_next_k_frames_and_masked_past_the_episode_end(data, norm
     assert valid_steps[1, :10].all() and not valid_steps[1, 10:].any()
     assert valid_steps[2, :1].all() and not valid_steps[2, 1:].any()
     # Past the end, targets never leak frames of the next episode.
-    decoded = norm.denormalise_actions(batch["action"][1], batch["hand_pos"][1])
+    decoded = norm.denormalise_actions(batch["action"][1], batch["observation.hand_pos"][1])
     np.testing.assert_allclose(decoded[9], data.action[end - 1], atol=1e-5)
     assert not batch["object_motion_mask"][1, 10:].any()
     assert not batch["trace_2d_mask"][1, 10:].any()
@@ -68,7 +67,9 @@ def test_absent_left_hand_is_masked_and_only_positions_are_normalised(data, norm
     offset = (
         batch["action"][0][:, POS_DIMS[3:]] * norm.hand_pos_std[:, 1] + norm.hand_pos_mean[:, 1]
     )
-    np.testing.assert_allclose(offset + batch["hand_pos"][0, 1], raw[:, 10:13], atol=1e-5)
+    np.testing.assert_allclose(
+        offset + batch["observation.hand_pos"][0, 1], raw[:, 10:13], atol=1e-5
+    )
     np.testing.assert_allclose(offset[0], 0.0, atol=1e-5)  # the chunk starts at the hand
 
 
@@ -77,7 +78,7 @@ def test_relative_and_absolute_normalisers_decode_to_the_same_ref_positions(data
     for relative in (True, False):
         norm = Normalizer.for_data(data, relative)
         batch = make_batch(data, norm, frames, None, AugmentConfig())
-        decoded = norm.denormalise_actions(batch["action"], batch["hand_pos"])
+        decoded = norm.denormalise_actions(batch["action"], batch["observation.hand_pos"])
         np.testing.assert_allclose(decoded[:, 0], data.action[frames], atol=1e-5)
     # Relative offsets are standardised per chunk step over the training frames: about unit
     # spread at the last step, where the hand has moved centimetres; exactly zero at step 0.
@@ -115,9 +116,14 @@ def test_augmented_batch_moves_anchor_and_trace_together(data, norm):
     frames = np.arange(0, 64, 8)
     plain = make_batch(data, norm, frames, None, cfg)
     aug = make_batch(data, norm, frames, np.random.default_rng(0), cfg)
-    assert not np.allclose(plain["anchor_uv"], aug["anchor_uv"])
-    np.testing.assert_allclose(aug["anchor_uv"], aug["trace_2d"][:, 0, 2], atol=1e-6)
-    assert aug["image"].dtype == np.uint8 and aug["image"].shape == (8, 240, 320, 3)
+    assert not np.allclose(plain["observation.anchor_uv"], aug["observation.anchor_uv"])
+    np.testing.assert_allclose(aug["observation.anchor_uv"], aug["trace_2d"][:, 0, 2], atol=1e-6)
+    assert aug["observation.image"].dtype == np.uint8 and aug["observation.image"].shape == (
+        8,
+        240,
+        320,
+        3,
+    )
 
 
 def test_ref_shift_moves_every_ref_pose_together_and_keeps_the_hand_object_blocks(data, norm):
@@ -129,10 +135,14 @@ def test_ref_shift_moves_every_ref_pose_together_and_keeps_the_hand_object_block
         data, norm, frames, np.random.default_rng(3),
         AugmentConfig(**quiet, ref_shift_m=0.0, ref_rotation_deg=0.0),
     )  # fmt: skip
-    np.testing.assert_allclose(still["ict"], plain["ict"], atol=1e-6)
-    np.testing.assert_allclose(moved["ict"][..., 10:], plain["ict"][..., 10:], atol=1e-6)
-    mask = plain["ict_mask"]
-    shift = np.linalg.norm(moved["hand_pos"] - plain["hand_pos"], axis=-1)[mask[:, :2]]
+    np.testing.assert_allclose(still["observation.ict"], plain["observation.ict"], atol=1e-6)
+    np.testing.assert_allclose(
+        moved["observation.ict"][..., 10:], plain["observation.ict"][..., 10:], atol=1e-6
+    )
+    mask = plain["observation.ict_mask"]
+    shift = np.linalg.norm(moved["observation.hand_pos"] - plain["observation.hand_pos"], axis=-1)[
+        mask[:, :2]
+    ]
     assert 0.01 < shift.mean() < 0.2  # up to 10 cm along each axis
 
     # Entity-to-entity geometry is unchanged: REF distances between the tokens' positions.
@@ -142,13 +152,17 @@ def test_ref_shift_moves_every_ref_pose_together_and_keeps_the_hand_object_block
 
     both = mask[:, :, None] & mask[:, None]
     np.testing.assert_allclose(
-        distances(moved["ict"])[both], distances(plain["ict"])[both], atol=1e-5
+        distances(moved["observation.ict"])[both],
+        distances(plain["observation.ict"])[both],
+        atol=1e-5,
     )
 
     # The chunk moves with the hand: each step's offset from the hand keeps its length.
     def offset_lengths(batch):
-        ref = norm.denormalise_actions(batch["action"], batch["hand_pos"])[..., POS_DIMS]
-        offsets = ref.reshape(*ref.shape[:-1], 2, 3) - batch["hand_pos"][:, None]
+        ref = norm.denormalise_actions(batch["action"], batch["observation.hand_pos"])[
+            ..., POS_DIMS
+        ]
+        offsets = ref.reshape(*ref.shape[:-1], 2, 3) - batch["observation.hand_pos"][:, None]
         return np.linalg.norm(offsets, axis=-1)
 
     present = plain["action_mask"][..., POS_DIMS].reshape(*plain["action_mask"].shape[:-1], 2, 3)
@@ -163,24 +177,32 @@ def test_recovery_moves_an_open_hand_consistently_and_returns_it_to_the_demonstr
     frames = data.frames("train")[::7][:64]
     plain = make_batch(data, norm, frames, None, cfg)
     rec = make_batch(data, norm, frames, np.random.default_rng(5), cfg)
-    delta = rec["hand_pos"][:, 1] - plain["hand_pos"][:, 1]  # serve_bread: the right hand
+    delta = (
+        rec["observation.hand_pos"][:, 1] - plain["observation.hand_pos"][:, 1]
+    )  # serve_bread: the right hand
     moved = np.linalg.norm(delta, axis=-1) > 1e-9
-    open_hand = plain["ict"][:, 1, 28] < 0.5
-    np.testing.assert_array_equal(moved, open_hand & plain["ict_mask"][:, 1])
+    open_hand = plain["observation.ict"][:, 1, 28] < 0.5
+    np.testing.assert_array_equal(moved, open_hand & plain["observation.ict_mask"][:, 1])
     assert 10 < moved.sum() < len(frames)  # the closed hands stay where they are
-    np.testing.assert_allclose(rec["ict"][~moved], plain["ict"][~moved], atol=1e-6)
+    np.testing.assert_allclose(
+        rec["observation.ict"][~moved], plain["observation.ict"][~moved], atol=1e-6
+    )
 
     # Every object's block for the right hand still reads T_e^-1 T_hand.
-    p_hand = rec["ict"][:, 1, 1:4] * 0.5
-    for e in range(2, rec["ict"].shape[1]):
-        present = rec["ict_mask"][:, e]
-        R_e = matrix_from_rot6d(rec["ict"][present, e, 4:10])
-        expected = np.einsum("bji,bj->bi", R_e, p_hand[present] - rec["ict"][present, e, 1:4] * 0.5)
-        np.testing.assert_allclose(rec["ict"][present, e, 19:22] * 0.5, expected, atol=1e-5)
+    p_hand = rec["observation.ict"][:, 1, 1:4] * 0.5
+    for e in range(2, rec["observation.ict"].shape[1]):
+        present = rec["observation.ict_mask"][:, e]
+        R_e = matrix_from_rot6d(rec["observation.ict"][present, e, 4:10])
+        expected = np.einsum(
+            "bji,bj->bi", R_e, p_hand[present] - rec["observation.ict"][present, e, 1:4] * 0.5
+        )
+        np.testing.assert_allclose(
+            rec["observation.ict"][present, e, 19:22] * 0.5, expected, atol=1e-5
+        )
 
     # The chunk starts at the moved hand, then replays the demonstration from where it was,
     # delayed by the return at 0.1 m/s; its grasp is not supervised.
-    ref = lambda b: norm.denormalise_actions(b["action"], b["hand_pos"])[..., 10:13]  # noqa: E731
+    ref = lambda b: norm.denormalise_actions(b["action"], b["observation.hand_pos"])[..., 10:13]  # noqa: E731
     rec_pos, plain_pos = ref(rec), ref(plain)
     for b in np.flatnonzero(moved):
         k_r = int(np.ceil(np.linalg.norm(delta[b]) / (0.1 / 30)))
@@ -198,10 +220,12 @@ def test_state_noise_leaves_the_blocks_of_an_absent_hand_zero(data):
     norm = Normalizer.for_data(data, relative=True)
     noisy = AugmentConfig(state_noise_pos=0.01, state_noise_rot=0.05, state_noise_grasp=0.1)
     batch = make_batch(data, norm, data.frames("train")[:64], np.random.default_rng(0), noisy)
-    assert not batch["ict_mask"][:, 0].any()  # serve_bread: the left hand is absent
-    assert not batch["ict"][..., 10:19].any()  # every block that refers to it
+    assert not batch["observation.ict_mask"][:, 0].any()  # serve_bread: the left hand is absent
+    assert not batch["observation.ict"][..., 10:19].any()  # every block that refers to it
     plain = make_batch(data, norm, data.frames("train")[:64], None, AugmentConfig())
-    assert not np.allclose(batch["ict"][:, 1, 19:28], plain["ict"][:, 1, 19:28])
+    assert not np.allclose(
+        batch["observation.ict"][:, 1, 19:28], plain["observation.ict"][:, 1, 19:28]
+    )
 
 
 def test_augmentations_are_fresh_each_epoch_and_repeat_for_the_same_seed(data, norm):
@@ -212,10 +236,10 @@ def test_augmentations_are_fresh_each_epoch_and_repeat_for_the_same_seed(data, n
 
     a, again, other_epoch = first(0, 0), first(0, 0), first(0, 1)
     assert all(torch.equal(a[k], again[k]) for k in a)
-    assert not torch.equal(a["image"], other_epoch["image"])
+    assert not torch.equal(a["observation.image"], other_epoch["observation.image"])
     batches = EpochBatches(data, norm, frames, 8, AugmentConfig(), 0, 0, True)
     batches.batches[1] = batches.batches[0]  # same frames at another batch index
-    assert not torch.equal(batches[0]["image"], batches[1]["image"])
+    assert not torch.equal(batches[0]["observation.image"], batches[1]["observation.image"])
 
 
 def test_worker_processes_deliver_the_same_batches_from_any_start(data, norm):

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from tasks.policy.config import AugmentConfig, LossConfig, ModelConfig
-from tasks.policy.data import Normalizer, load_policy_data, make_batch
+from tasks.policy.data import load_policy_data, make_batch
 from tasks.policy.flow_matching import (
     dimension_weights,
     flow_matching_loss,
@@ -15,6 +15,7 @@ from tasks.policy.flow_matching import (
     training_loss,
 )
 from tasks.policy.model import PolicyModel
+from tasks.policy.processor import Normalizer
 
 TINY = {"layers": 1, "heads": 2, "width": 32, "dropout": 0.0, "encoder_layers": 1}
 
@@ -98,7 +99,10 @@ def test_two_mode_actions_are_sampled_in_proportion_not_averaged(dims):
     heads = {"object_motion": False, "trace_2d": False, "latent_consistency": False}
     cfg = ModelConfig(**{**TINY, "width": 64, "layers": 2, "encoder_layers": 0}, **heads)
     model = PolicyModel(cfg.model_copy(update={"use_image": False}), horizon=2)
-    obs = {"ict": torch.zeros(1, 8, 29), "ict_mask": torch.ones(1, 8, dtype=torch.bool)}
+    obs = {
+        "observation.ict": torch.zeros(1, 8, 29),
+        "observation.ict_mask": torch.ones(1, 8, dtype=torch.bool),
+    }
     centre = torch.zeros(20)
     centre[:dims] = torch.tensor([1.0, 0.5])[:dims] * 3.0
     mask = torch.zeros(1, 2, 20, dtype=torch.bool)

@@ -14,7 +14,7 @@ from tasks.policy.checkpoint import CHECKPOINT, STATE
 from tasks.policy.config import resolve_config
 from tasks.policy.data import decode_jpeg, load_policy_data
 from tasks.policy.inference import Observation, Policy
-from tasks.policy.train import lr_factor, train_policy
+from tasks.policy.train import fit_policy, lr_factor
 
 TINY = [
     "model.layers=1",
@@ -38,7 +38,7 @@ class TrainingKilledError(Exception):
 @pytest.fixture(scope="module")
 def uninterrupted(small_dataset, tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("runs") / "full"
-    result = train_policy(small_dataset, resolve_config("cpu-small", TINY), run_dir)
+    result = fit_policy(small_dataset, resolve_config("cpu-small", TINY), run_dir)
     return result
 
 
@@ -78,9 +78,9 @@ def test_resumed_run_matches_an_uninterrupted_one(small_dataset, tmp_path, unint
             raise TrainingKilledError
 
     with pytest.raises(TrainingKilledError):
-        train_policy(small_dataset, cfg, run_dir, on_step=stop_at_5)
+        fit_policy(small_dataset, cfg, run_dir, on_step=stop_at_5)
     assert json.loads((run_dir / CHECKPOINT / "state.json").read_text())["step"] == 4
-    resumed = train_policy(small_dataset, cfg, run_dir)
+    resumed = fit_policy(small_dataset, cfg, run_dir)
     assert resumed.step == 6 and resumed.metrics == uninterrupted.metrics
     for name in ("model", "ema", "optimizer"):
         a = load_file(uninterrupted.run_dir / CHECKPOINT / f"{name}.safetensors")

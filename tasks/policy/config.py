@@ -32,7 +32,7 @@ class ModelConfig(_Strict):
     # names a shared context encoder without its depth; 2 is our choice.
     encoder_layers: int = Field(2, ge=0)
     patch_size: int = Field(16, ge=4)  # 16x16 patches on 240x320 (appendix I)
-    # True: chunk positions as offsets from the current hand position (tasks/policy/data.
+    # True: chunk positions as offsets from the current hand position (tasks/policy/processor.
     # Normalizer); False: absolute REF positions. The paper leaves the parameterisation open.
     # Absolute is our default: with offsets, a policy closed wherever along the bread its arm
     # started; with absolute positions the grasp point is nearly the object token's position

@@ -7,12 +7,8 @@ masks at episode ends. Workers (torch DataLoader, fork) decode and augment whole
 OpenCV on uint8 images. A batch's randomness comes from (run seed, epoch, batch index) only,
 so every epoch sees fresh augmentations and a resumed run sees the same batches.
 
-Normalisation: action positions are absolute REF positions standardised by the dataset's
-mean/std (stats.json), the policy's default; or, with `relative=True`, offsets from the current
-hand position (the hand token's REF translation, as the policy sees it), standardised by the
-offsets' mean/std over the training frames.
-The anchor position by its stats.json mean/std. 6D rotations, grasp, ICT tokens (translations
-already divided by 0.5 m) and 2D keypoints (already in [0, 1]) are kept as they are.
+A batch holds exactly the features of tasks/policy/features.py, normalised by
+tasks/policy/processor.py.
 """
 
 from __future__ import annotations
@@ -30,8 +26,10 @@ from schemas.constants import (
     ACTION_DIM,
     ACTION_GRASP,
     ACTION_POS,
-    ACTION_ROT,
+    ANCHOR_SLOT,
     CHUNK_SIZE,
+    HAND_ENTITIES,
+    LEFT,
     MAX_ENTITIES,
     MAX_OBJECTS,
     NUM_TRACE_KEYPOINTS,
@@ -39,141 +37,30 @@ from schemas.constants import (
     POLICY_IMAGE_HEIGHT,
     POLICY_IMAGE_WIDTH,
     POSE9,
+    POSE9_POS,
+    POSE9_ROT6D,
+    RIGHT,
     TOKEN_DIM,
     TOKEN_E_T_LH,
     TOKEN_E_T_RH,
     TOKEN_GRASP,
+    TOKEN_REF_T_E,
     TOKEN_TRANSLATION_SCALE_M,
+    TRACE_ANCHOR,
 )
 from schemas.errors import HumanEgoError
 from schemas.geometry import matrix_from_rot6d
 from storage.datasets import open_dataset
 from tasks.policy.config import AugmentConfig
+from tasks.policy.features import GRASP_DIMS, HAND_POSE_DIMS, POS_DIMS, ROT_DIMS, as_batch
+from tasks.policy.processor import Normalizer, hand_positions
 
-ANCHOR_KEYPOINT = 2  # keypoints_2d order: left gripper, right gripper, anchor object
-POS_DIMS = np.r_[ACTION_POS[0], ACTION_POS[1]]  # (6,) position dims of the 20-D action
-ROT_DIMS = np.r_[ACTION_ROT[0], ACTION_ROT[1]]  # (12,)
-GRASP_DIMS = np.array(ACTION_GRASP)  # (2,)
-HAND_POSE_DIMS = tuple(np.r_[ACTION_POS[h], ACTION_ROT[h]] for h in range(2))  # (9,) per hand
-_STD_FLOOR_M = 1e-3  # a constant feature must not blow up the normalisation
-# Per-step offsets: the first steps' spread is the hand-token state noise (2 mm, AugmentConfig),
-# which the network cannot predict; standardised by less, it would dominate the loss.
-_STEP_STD_FLOOR_M = 0.01
+_TOKEN_POSES = (TOKEN_REF_T_E, TOKEN_E_T_LH, TOKEN_E_T_RH)  # a token's three pose-9 blocks
 
 
-def hand_positions(ict: np.ndarray) -> np.ndarray:
-    """(..., E, 29) ICT tokens -> (..., 2, 3) current left/right hand positions in REF metres."""
-    return ict[..., :2, 1:4] * TOKEN_TRANSLATION_SCALE_M
-
-
-@dataclass(frozen=True)
-class Normalizer:
-    """Position normalisation of actions (per hand) and of the anchor object's pose.
-
-    Relative (`relative=True`; the policy's default is absolute, `ModelConfig.relative_positions`
-    says why; the paper states camera-frame targets without their parameterisation): a chunk's
-    positions are offsets from the current hand position, so the network need not copy the
-    hand's absolute position through attention, and an error in the first steps of a chunk no
-    longer scales with how far the hand is from the dataset mean.
-    The offsets are standardised per chunk step: one spread for all 50 steps (the far steps'
-    several centimetres) left 12.7 mm of sampling error at step 0, where the true offset is
-    zero. Decoded targets are still absolute REF positions.
-    """
-
-    # Metres, REF: (K, 2, 3) per chunk step of the offsets (relative), or (2, 3) of positions.
-    hand_pos_mean: np.ndarray
-    hand_pos_std: np.ndarray
-    anchor_pos_mean: np.ndarray  # (3,)
-    anchor_pos_std: np.ndarray  # (3,)
-    relative: bool  # no default: the one place for it is ModelConfig.relative_positions
-
-    @classmethod
-    def for_data(cls, data: PolicyData, relative: bool) -> Normalizer:
-        """Anchor statistics from stats.json; hand statistics from stats.json (absolute) or
-        from the K-step offsets of the training frames (relative)."""
-        stats, file = data.stats, f"dataset {data.dataset_id}: stats.json"
-        try:
-            action_mean = np.asarray(stats["action"]["mean"], np.float32).ravel()
-            action_std = np.asarray(stats["action"]["std"], np.float32).ravel()
-            objects = stats["observation.object_poses"]
-            object_mean = np.asarray(objects["mean"], np.float32).ravel()
-            object_std = np.asarray(objects["std"], np.float32).ravel()
-        except KeyError as missing:
-            raise HumanEgoError(f"{file}: {missing}: missing (mean and std expected)") from None
-        if action_mean.shape != (ACTION_DIM,) or object_mean.shape != (MAX_OBJECTS * POSE9,):
-            raise HumanEgoError(f"{file}: action/object_poses stats: wrong length")
-        if relative:
-            hand_mean, hand_std = _offset_stats(data)
-            hand_std = np.maximum(hand_std, _STEP_STD_FLOOR_M)
-        else:
-            hand_mean, hand_std = (
-                action_mean[POS_DIMS],
-                np.maximum(action_std[POS_DIMS], _STD_FLOOR_M),
-            )
-        return cls(
-            hand_pos_mean=hand_mean.reshape(*hand_mean.shape[:-1], 2, 3),
-            hand_pos_std=hand_std.reshape(*hand_std.shape[:-1], 2, 3),
-            anchor_pos_mean=object_mean[:3],
-            anchor_pos_std=np.maximum(object_std[:3], _STD_FLOOR_M),
-            relative=relative,
-        )
-
-    def to_json(self) -> dict:
-        out: dict = {k: getattr(self, k) for k in self.__dataclass_fields__}
-        return {k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in out.items()}
-
-    @classmethod
-    def from_json(cls, data: dict) -> Normalizer:
-        arrays = {k: np.asarray(v, np.float32) for k, v in data.items() if k != "relative"}
-        return cls(**arrays, relative=bool(data.get("relative", False)))
-
-    def _origin(self, hands: np.ndarray | None, ndim: int) -> np.ndarray:
-        """(..., 1, 6) positions subtracted before standardising: hands (..., 2, 3) or 0."""
-        if not self.relative:
-            return np.zeros(6, np.float32)
-        if hands is None:
-            raise ValueError("relative normaliser: the current hand positions are needed")
-        origin = hands.reshape(*hands.shape[:-2], 6)
-        return origin[..., None, :] if ndim > origin.ndim else origin
-
-    def _hand_stats(self, steps: int) -> tuple[np.ndarray, np.ndarray]:
-        """Mean and std broadcastable to (..., steps, 6): the first `steps` per-step rows
-        (relative), or the one shared row."""
-        mean, std = self.hand_pos_mean.reshape(-1, 6), self.hand_pos_std.reshape(-1, 6)
-        return mean[:steps], std[:steps]
-
-    def normalise_actions(self, action: np.ndarray, hands: np.ndarray | None = None) -> np.ndarray:
-        """(..., K, 20) REF actions, K from step 0 of a chunk -> positions standardised
-        (offsets from `hands` (..., 2, 3) when relative), rotations and grasp unchanged."""
-        out = action.copy()
-        origin = self._origin(hands, action.ndim)
-        mean, std = self._hand_stats(action.shape[-2])
-        out[..., POS_DIMS] = (action[..., POS_DIMS] - origin - mean) / std
-        return out
-
-    def denormalise_actions(
-        self, action: np.ndarray, hands: np.ndarray | None = None
-    ) -> np.ndarray:
-        out = action.copy()
-        origin = self._origin(hands, action.ndim)
-        mean, std = self._hand_stats(action.shape[-2])
-        out[..., POS_DIMS] = action[..., POS_DIMS] * std + mean + origin
-        return out
-
-
-def _offset_stats(data: PolicyData) -> tuple[np.ndarray, np.ndarray]:
-    """(K, 6) mean and std per chunk step of action position minus current hand position,
-    over every training frame's chunk (inside its episode, hand present)."""
-    rows = data.frames("train")
-    ahead, valid = data.chunk_rows(rows, CHUNK_SIZE)
-    positions = data.action[:, POS_DIMS]
-    offsets = positions[ahead] - hand_positions(data.ict[rows]).reshape(-1, 1, 6)
-    present = data.action_mask[:, POS_DIMS][ahead] & valid[..., None]
-    present &= data.ict_mask[rows][:, None, np.repeat([0, 1], 3)]
-    count = np.maximum(present.sum(0), 1)
-    mean = (offsets * present).sum(0) / count
-    var = (((offsets - mean) ** 2) * present).sum(0) / count
-    return mean.astype(np.float32), np.sqrt(var).astype(np.float32)
+def _part(block: slice, part: slice) -> slice:
+    """The columns of `part` (POSE9_POS or POSE9_ROT6D) of a token's pose-9 `block`."""
+    return slice(block.start + part.start, block.start + part.stop)
 
 
 @dataclass
@@ -250,13 +137,14 @@ def load_policy_data(dataset_dir: Path) -> PolicyData:
 
     jpeg, offsets = _binary(frames.column("observation.image"))
     objects = _fixed(frames, "observation.object_poses", (MAX_OBJECTS, POSE9), np.float32)
+    object_mask = _fixed(frames, "observation.object_mask", (MAX_OBJECTS,), bool)
     return PolicyData(
         ict=_fixed(frames, "observation.ict", (MAX_ENTITIES, TOKEN_DIM), np.float32),
         ict_mask=_fixed(frames, "observation.ict_mask", (MAX_ENTITIES,), bool),
         action=_fixed(frames, "action", (ACTION_DIM,), np.float32),
         action_mask=_fixed(frames, "action_mask", (ACTION_DIM,), bool),
-        anchor_pose=np.ascontiguousarray(objects[:, 0]),
-        anchor_mask=_fixed(frames, "observation.object_mask", (MAX_OBJECTS,), bool)[:, 0].copy(),
+        anchor_pose=np.ascontiguousarray(objects[:, ANCHOR_SLOT]),
+        anchor_mask=object_mask[:, ANCHOR_SLOT].copy(),
         keypoints_2d=_fixed(
             frames, "observation.keypoints_2d", (NUM_TRACE_KEYPOINTS, 2), np.float32
         ),
@@ -397,9 +285,11 @@ def _move_poses(R: np.ndarray, t: np.ndarray, pose9: np.ndarray, scale: float = 
     """In place: (B, ..., 9) poses [translation / scale, 6D] -> T @ pose for (B, 3, 3), (B, 3)."""
     lead = (slice(None),) + (None,) * (pose9.ndim - 2)
     Rb, tb = R[lead], t[lead]
-    pose9[..., :3] = (np.einsum("...ij,...j->...i", Rb, pose9[..., :3] * scale) + tb) / scale
-    for cols in (slice(3, 6), slice(6, 9)):
-        pose9[..., cols] = np.einsum("...ij,...j->...i", Rb, pose9[..., cols])
+    p = pose9[..., POSE9_POS]
+    pose9[..., POSE9_POS] = (np.einsum("...ij,...j->...i", Rb, p * scale) + tb) / scale
+    rot6d = pose9[..., POSE9_ROT6D]  # a view: its two columns are rotated in place
+    for cols in (slice(0, 3), slice(3, 6)):
+        rot6d[..., cols] = np.einsum("...ij,...j->...i", Rb, rot6d[..., cols])
 
 
 def shift_ref(
@@ -419,9 +309,9 @@ def shift_ref(
     B = len(ict)
     R = _small_rotations(rng, (B,), math.radians(cfg.ref_rotation_deg))
     t = rng.uniform(-cfg.ref_shift_m, cfg.ref_shift_m, (B, 3))
-    poses = ict[..., 1:10]
+    poses = ict[..., TOKEN_REF_T_E]
     _move_poses(R, t, poses, TOKEN_TRANSLATION_SCALE_M)
-    ict[..., 1:10] = np.where(ict_mask[..., None], poses, 0.0)
+    ict[..., TOKEN_REF_T_E] = np.where(ict_mask[..., None], poses, 0.0)
     for dims in HAND_POSE_DIMS:
         hand = action[..., dims]
         _move_poses(R, t, hand)
@@ -457,7 +347,7 @@ def recover_hands(
     entities = np.arange(ict.shape[1])
     hand_blocks = (TOKEN_E_T_LH, TOKEN_E_T_RH)
     # Each entity's REF rotation (B, E, 3, 3), once: the moves below change translations only.
-    R = matrix_from_rot6d(ict[..., 4:10])
+    R = matrix_from_rot6d(ict[..., _part(TOKEN_REF_T_E, POSE9_ROT6D)])
     for h, block in enumerate(hand_blocks):
         dims = HAND_POSE_DIMS[h]
         chosen = (
@@ -468,13 +358,12 @@ def recover_hands(
         chosen &= rng.random(B) < cfg.recovery_p
         for b in np.flatnonzero(chosen):
             delta = rng.standard_normal(3) * cfg.recovery_sigma_m
-            ict[b, h, 1:4] += delta / TOKEN_TRANSLATION_SCALE_M
+            ict[b, h, _part(TOKEN_REF_T_E, POSE9_POS)] += delta / TOKEN_TRANSLATION_SCALE_M
             others = ict_mask[b] & (entities != h)
             moved = np.einsum("eji,j->ei", R[b], delta) / TOKEN_TRANSLATION_SCALE_M
-            ict[b, others, block.start : block.start + 3] += moved[others]
+            ict[b, others, _part(block, POSE9_POS)] += moved[others]
             if ict_mask[b, 1 - h]:
-                other_block = hand_blocks[1 - h]
-                ict[b, h, other_block.start : other_block.start + 3] -= moved[h]
+                ict[b, h, _part(hand_blocks[1 - h], POSE9_POS)] -= moved[h]
             k_r = math.ceil(float(np.linalg.norm(delta)) / step_m)
             source = np.maximum(k - k_r, 0)
             action[b][:, dims] = action[b][source][:, dims]
@@ -493,13 +382,14 @@ def make_batch(
     frames: np.ndarray,
     rng: np.random.Generator | None,
     cfg: AugmentConfig,
-    horizon: int = CHUNK_SIZE,
 ) -> dict[str, np.ndarray]:
-    """Observations at `frames` (B,) with their K-step targets and masks; augmented if `rng`."""
+    """The features (tasks/policy/features.py) at `frames` (B,): observations with their K-step
+    targets and masks; augmented if `rng`."""
     augment = rng is not None and cfg.enabled
     B = len(frames)
     end = data.episode_end[frames][:, None]  # (B, 1)
-    rows, valid = data.chunk_rows(frames, horizon + 1)  # (B, K+1): t .. t+K
+    K = CHUNK_SIZE
+    rows, valid = data.chunk_rows(frames, K + 1)  # (B, K+1): t .. t+K
     # Sub-step interpolation (appendix F.1 iii): blend each frame with its successor.
     alpha = np.zeros(B, np.float32)
     if augment:
@@ -513,7 +403,6 @@ def make_batch(
     def both(m: np.ndarray) -> np.ndarray:
         return m[rows] & m[nxt]
 
-    K = horizon
     action = blend(data.action)[:, :K]  # (B, K, 20)
     nearer = np.where(alpha[:, None] >= 0.5, nxt, rows)[:, :K]
     action[..., GRASP_DIMS] = data.action[nearer][..., GRASP_DIMS]  # grasp stays binary
@@ -531,21 +420,25 @@ def make_batch(
         ict, ict_mask = ict_all[:, 0], ict_mask_all[:, 0]
         recover_hands(rng, cfg, ict, ict_mask, action, action_mask)
         # Target noise (appendix F.1 ii): 1 mm on positions, 0.5 degrees on rotations.
-        action[..., POS_DIMS] += rng.standard_normal((B, K, 6)) * cfg.target_pos_noise_m
+        action[..., POS_DIMS] += rng.standard_normal((B, K, len(POS_DIMS))) * cfg.target_pos_noise_m
         R = _small_rotations(rng, (B, K, 2), math.radians(cfg.target_rot_noise_deg))
         cols = action[..., ROT_DIMS].reshape(B, K, 2, 2, 3)  # hand, column, xyz
-        action[..., ROT_DIMS] = np.einsum("bkhij,bkhcj->bkhci", R, cols).reshape(B, K, 12)
+        rotated = np.einsum("bkhij,bkhcj->bkhci", R, cols)
+        action[..., ROT_DIMS] = rotated.reshape(B, K, len(ROT_DIMS))
         # State-noise injection on the hand tokens (appendix F.1 "Additional tricks").
-        hands = ict[:, :2].copy()
-        for block in (slice(1, 4), slice(10, 13), slice(19, 22)):
-            hands[..., block] += rng.standard_normal(hands[..., block].shape) * cfg.state_noise_pos
-        for block in (slice(4, 10), slice(13, 19), slice(22, 28)):
-            hands[..., block] += rng.standard_normal(hands[..., block].shape) * cfg.state_noise_rot
-        hands[..., 28] += rng.standard_normal(hands[..., 28].shape) * cfg.state_noise_grasp
+        hands = ict[:, HAND_ENTITIES].copy()
+        for part, sigma in ((POSE9_POS, cfg.state_noise_pos), (POSE9_ROT6D, cfg.state_noise_rot)):
+            for block in _TOKEN_POSES:
+                cols = _part(block, part)
+                hands[..., cols] += rng.standard_normal(hands[..., cols].shape) * sigma
+        grasp = hands[..., TOKEN_GRASP]
+        hands[..., TOKEN_GRASP] += rng.standard_normal(grasp.shape) * cfg.state_noise_grasp
         # A block that refers to an absent hand stays zero, as the token builder leaves it.
-        hands[..., TOKEN_E_T_LH] *= ict_mask[:, None, 0, None]
-        hands[..., TOKEN_E_T_RH] *= ict_mask[:, None, 1, None]
-        ict[:, :2] = np.where(ict_mask[:, :2, None], hands, ict[:, :2])
+        hands[..., TOKEN_E_T_LH] *= ict_mask[:, None, LEFT, None]
+        hands[..., TOKEN_E_T_RH] *= ict_mask[:, None, RIGHT, None]
+        ict[:, HAND_ENTITIES] = np.where(
+            ict_mask[:, HAND_ENTITIES, None], hands, ict[:, HAND_ENTITIES]
+        )
 
     images = np.empty((B, POLICY_IMAGE_HEIGHT, POLICY_IMAGE_WIDTH, 3), np.uint8)
     for i, row in enumerate(frames):
@@ -556,25 +449,25 @@ def make_batch(
             kp[i] = crop_points(kp[i], box)  # the 2D targets move with the image
         images[i] = image
 
-    anchor[..., :3] = (anchor[..., :3] - norm.anchor_pos_mean) / norm.anchor_pos_std
-    hands_now = hand_positions(ict).astype(np.float32)  # after state noise: what the model sees
-    return {
-        "image": images,
-        "ict": ict.astype(np.float32),
-        "ict_mask": ict_mask,
-        "anchor_uv": kp[:, 0, ANCHOR_KEYPOINT].astype(np.float32),
-        "anchor_uv_mask": kp_mask[:, 0, ANCHOR_KEYPOINT],
-        "hand_pos": hands_now,  # the origin of relative actions
-        "action": norm.normalise_actions(action, hands_now).astype(np.float32),
-        "action_mask": action_mask,
-        "object_motion": anchor.astype(np.float32),
-        "object_motion_mask": anchor_mask,
-        "trace_2d": kp[:, :K].astype(np.float32),
-        "trace_2d_mask": kp_mask[:, :K] & valid[:, :K, None],
-        # Latent consistency: the hand tokens K steps ahead.
-        "future_hands": ict_all[:, K, :2].astype(np.float32),
-        "future_hands_mask": ict_mask_all[:, K, :2] & valid[:, K, None],
-    }
+    hands_now = hand_positions(ict)  # after state noise: what the model sees
+    return as_batch(
+        {
+            "observation.image": images,
+            "observation.ict": ict,
+            "observation.ict_mask": ict_mask,
+            "observation.anchor_uv": kp[:, 0, TRACE_ANCHOR],
+            "observation.anchor_uv_mask": kp_mask[:, 0, TRACE_ANCHOR],
+            "observation.hand_pos": hands_now,
+            "action": norm.normalise_actions(action, hands_now),
+            "action_mask": action_mask,
+            "object_motion": norm.normalise_object_motion(anchor),
+            "object_motion_mask": anchor_mask,
+            "trace_2d": kp[:, :K],
+            "trace_2d_mask": kp_mask[:, :K] & valid[:, :K, None],
+            "future_hands": ict_all[:, K, HAND_ENTITIES],
+            "future_hands_mask": ict_mask_all[:, K, HAND_ENTITIES] & valid[:, K, None],
+        }
+    )
 
 
 class EpochBatches(torch.utils.data.Dataset):
@@ -603,7 +496,7 @@ class EpochBatches(torch.utils.data.Dataset):
     def __getitem__(self, b: int) -> dict[str, torch.Tensor]:
         rng = np.random.default_rng([self.seed, self.epoch, b]) if self.train else None
         batch = make_batch(self.data, self.norm, self.batches[b], rng, self.cfg)
-        return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in batch.items()}
+        return {k: torch.from_numpy(v) for k, v in batch.items()}
 
 
 def make_loader(batches: EpochBatches, num_workers: int, start: int = 0):

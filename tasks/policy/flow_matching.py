@@ -13,7 +13,7 @@ from torch import Tensor
 
 from schemas.constants import ACTION_DIM
 from tasks.policy.config import LossConfig
-from tasks.policy.data import GRASP_DIMS, POS_DIMS, ROT_DIMS
+from tasks.policy.features import GRASP_DIMS, POS_DIMS, ROT_DIMS
 from tasks.policy.model import Context, PolicyModel
 
 

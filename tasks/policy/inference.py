@@ -23,24 +23,28 @@ import numpy as np
 import torch
 from pydantic import ValidationError
 
-from schemas.constants import (
-    ACTION_DIM,
-    MAX_ENTITIES,
-    POLICY_IMAGE_HEIGHT,
-    POLICY_IMAGE_WIDTH,
-    TOKEN_DIM,
-)
+from schemas.constants import ACTION_DIM, HAND_ENTITIES, HANDS
 from schemas.errors import HumanEgoError, first_validation_error
 from schemas.geometry import matrix_from_rot6d
 from tasks.policy.checkpoint import STATE, checkpoint_dir, load_weights, read_state
 from tasks.policy.config import PolicyConfig
-from tasks.policy.data import Normalizer, hand_positions
+from tasks.policy.features import (
+    GRASP_DIMS,
+    INPUT_FEATURES,
+    POS_DIMS,
+    ROT_DIMS,
+    as_batch,
+    batch_keys,
+)
 from tasks.policy.flow_matching import sample_chunk
 from tasks.policy.model import Context, PolicyModel
+from tasks.policy.processor import Normalizer, hand_positions
 
 
 @dataclass(frozen=True)
 class Observation:
+    """One cycle's observation: field `x` is the input feature `observation.x`."""
+
     image: np.ndarray  # (240, 320, 3) uint8 RGB, the policy image
     ict: np.ndarray  # (MAX_ENTITIES, 29) float32 ICT tokens
     ict_mask: np.ndarray  # (MAX_ENTITIES,) bool
@@ -56,11 +60,35 @@ class ActionChunk:
     hand_mask: np.ndarray  # (2,) bool: the hand's token was present (absent arms hold home)
 
 
-def _check(name: str, value: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+_INPUTS = batch_keys(INPUT_FEATURES)  # observation.<field> -> (shape, dtype)
+
+
+def _check(field: str, value: np.ndarray) -> np.ndarray:
+    """An `Observation` field against its feature's declared shape, cast to the declared dtype;
+    an image must have it already (a float image would be scaled wrongly)."""
     value = np.asarray(value)
+    shape, dtype = _INPUTS[f"observation.{field}"]
     if value.shape != shape:
-        raise HumanEgoError(f"observation: {name}: expected shape {shape}, got {value.shape}")
-    return value
+        raise HumanEgoError(f"observation: {field}: expected shape {shape}, got {value.shape}")
+    if field == "image" and value.dtype != dtype:
+        raise HumanEgoError(f"observation: image: expected uint8 RGB, got {value.dtype}")
+    return value.astype(dtype, copy=False)
+
+
+def _check_weights(file: Path, weights: dict[str, torch.Tensor], model: PolicyModel) -> None:
+    """One line for weights that do not fit the model this code builds from the declared
+    features and the checkpoint's config, rather than torch's list of mismatches."""
+    expected = model.state_dict()
+    odd = sorted(expected.keys() ^ weights.keys())
+    if odd:
+        what = "missing" if odd[0] in expected else "not in this code's model"
+        raise HumanEgoError(f"{file}: {odd[0]}: {what} (a checkpoint of another code version?)")
+    for name, tensor in expected.items():
+        if weights[name].shape != tensor.shape:
+            raise HumanEgoError(
+                f"{file}: {name}: shape {tuple(weights[name].shape)}, this code's features"
+                f" give {tuple(tensor.shape)} (a checkpoint written for other features?)"
+            )
 
 
 class Policy:
@@ -100,32 +128,29 @@ class Policy:
                 " version of the code?)"
             ) from None
         model = PolicyModel(config.model)
-        model.load_state_dict(load_weights(folder, "ema"))
+        weights = load_weights(folder, "ema")
+        _check_weights(folder / "ema.safetensors", weights, model)
+        model.load_state_dict(weights)
         norm = Normalizer.from_json(state["normalizer"])
         return cls(model, config, norm, torch.device(device), noise_seed)
 
     def inputs(self, obs: Observation) -> dict[str, torch.Tensor]:
-        """The model's input batch of one observation, validated."""
-        image = _check("image", obs.image, (POLICY_IMAGE_HEIGHT, POLICY_IMAGE_WIDTH, 3))
-        if image.dtype != np.uint8:
-            raise HumanEgoError(f"observation: image: expected uint8 RGB, got {image.dtype}")
-        ict = _check("ict", obs.ict, (MAX_ENTITIES, TOKEN_DIM)).astype(np.float32)
-        mask = _check("ict_mask", obs.ict_mask, (MAX_ENTITIES,)).astype(bool)
+        """The input features (tasks/policy/features.py) of one observation, validated."""
+        image = _check("image", obs.image)
+        ict, mask = _check("ict", obs.ict), _check("ict_mask", obs.ict_mask)
         if not np.isfinite(ict[mask]).all():
             raise HumanEgoError("observation: ict: non-finite values in a valid token")
-        uv = (
-            np.zeros(2, np.float32)
-            if obs.anchor_uv is None
-            else _check("anchor_uv", obs.anchor_uv, (2,))
-        )
-        batch = {
-            "image": torch.from_numpy(np.ascontiguousarray(image))[None],
-            "ict": torch.from_numpy(ict)[None],
-            "ict_mask": torch.from_numpy(mask)[None],
-            "anchor_uv": torch.from_numpy(np.array(uv, np.float32))[None],
-            "anchor_uv_mask": torch.tensor([obs.anchor_uv is not None]),
+        seen = obs.anchor_uv is not None
+        one = {
+            "observation.image": image,
+            "observation.ict": ict,
+            "observation.ict_mask": mask,
+            "observation.anchor_uv": _check("anchor_uv", obs.anchor_uv) if seen else np.zeros(2),
+            "observation.anchor_uv_mask": np.array(seen),
+            "observation.hand_pos": hand_positions(ict),
         }
-        return {k: v.to(self.device) for k, v in batch.items()}
+        batch = as_batch({k: v[None] for k, v in one.items()}, INPUT_FEATURES)
+        return {k: torch.from_numpy(v).to(self.device) for k, v in batch.items()}
 
     @torch.no_grad()
     def encode(self, obs: Observation) -> Context:
@@ -142,12 +167,13 @@ class Policy:
         """(K, 20) normalised chunk planned from `obs` -> REF positions (offsets added to the
         observed hand positions when relative), rotations, grasp values and flags."""
         hands = hand_positions(np.asarray(obs.ict, np.float32))
-        actions = self.norm.denormalise_actions(chunk, hands).reshape(-1, 2, 10)
-        grasp = np.clip(actions[..., 9], 0.0, 1.0)
+        actions = self.norm.denormalise_actions(chunk, hands)  # (K, 20)
+        per_hand = (len(actions), len(HANDS), -1)
+        grasp = np.clip(actions[..., GRASP_DIMS], 0.0, 1.0)
         return ActionChunk(
-            positions=actions[..., :3].astype(np.float64),
-            rotations=matrix_from_rot6d(actions[..., 3:9]),
+            positions=actions[..., POS_DIMS].reshape(per_hand).astype(np.float64),
+            rotations=matrix_from_rot6d(actions[..., ROT_DIMS].reshape(per_hand)),
             grasp=grasp,
             closed=grasp > self.config.train.grasp_threshold,
-            hand_mask=np.asarray(obs.ict_mask[:2], bool),
+            hand_mask=np.asarray(obs.ict_mask[HAND_ENTITIES], bool),
         )

@@ -9,11 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from schemas.constants import ACTION_POS, ACTION_ROT, HANDS
 from schemas.geometry import matrix_from_rot6d, rotation_angle
-from tasks.policy.data import GRASP_DIMS
-
-_HAND_POS = (slice(0, 3), slice(10, 13))
-_HAND_ROT = (slice(3, 9), slice(13, 19))
+from tasks.policy.features import GRASP_DIMS
 
 
 def chunk_metrics(
@@ -21,17 +19,15 @@ def chunk_metrics(
 ) -> dict[str, float]:
     """pred, true: (N, K, 20) denormalised REF actions; mask: (N, K, 20) bool."""
     pos_err, rot_err, first_err, last_err = [], [], [], []
-    for hand in range(2):
-        valid = mask[..., _HAND_POS[hand]].all(-1)
-        d = np.linalg.norm(pred[..., _HAND_POS[hand]] - true[..., _HAND_POS[hand]], axis=-1)
+    for hand in range(len(HANDS)):
+        p, r = ACTION_POS[hand], ACTION_ROT[hand]
+        valid = mask[..., p].all(-1)
+        d = np.linalg.norm(pred[..., p] - true[..., p], axis=-1)
         pos_err.append(d[valid])
         first_err.append(d[:, 0][valid[:, 0]])
         last_err.append(d[:, -1][valid[:, -1]])
-        angle = rotation_angle(
-            matrix_from_rot6d(pred[..., _HAND_ROT[hand]]),
-            matrix_from_rot6d(true[..., _HAND_ROT[hand]]),
-        )
-        rot_err.append(angle[mask[..., _HAND_ROT[hand]].all(-1)])
+        angle = rotation_angle(matrix_from_rot6d(pred[..., r]), matrix_from_rot6d(true[..., r]))
+        rot_err.append(angle[mask[..., r].all(-1)])
     valid_grasp = mask[..., GRASP_DIMS]
     closed_pred = pred[..., GRASP_DIMS][valid_grasp] > grasp_threshold
     closed_true = true[..., GRASP_DIMS][valid_grasp] > 0.5

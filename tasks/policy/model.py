@@ -32,8 +32,7 @@ from schemas.constants import (
     TOKEN_DIM,
 )
 from tasks.policy.config import ModelConfig
-
-_IMAGE_MEAN, _IMAGE_STD = 0.45, 0.25
+from tasks.policy.features import IMAGE_MEAN, IMAGE_STD
 
 
 @dataclass
@@ -186,20 +185,21 @@ class PolicyModel(nn.Module):
         self.latent = MLP(D, 2 * D, 2 * TOKEN_DIM) if cfg.latent_consistency else None
 
     def encode_context(self, obs: dict[str, Tensor]) -> Context:
-        """obs: image (B, 240, 320, 3) uint8 RGB, ict (B, E, 29), ict_mask (B, E) bool,
-        anchor_uv (B, 2) normalised and anchor_uv_mask (B,) bool (region attention only)."""
-        B = obs["ict"].shape[0]
+        """obs: the observation features (tasks/policy/features.py): observation.image
+        (B, 240, 320, 3) uint8 RGB, observation.ict (B, E, 29) and its mask (B, E), and for
+        region attention only observation.anchor_uv (B, 2) normalised and its mask (B,)."""
+        B = obs["observation.ict"].shape[0]
         device = self.null_token.device
         tokens = [self.null_token.expand(B, 1, -1) + self.stream[0]]
         valid = [torch.ones(B, 1, dtype=torch.bool, device=device)]
         spotlight = [torch.zeros(B, 1, device=device)]
         if self.cfg.use_ict:
-            tokens.append(self.ict_proj(obs["ict"]) + self.stream[1])
-            valid.append(obs["ict_mask"])
-            spotlight.append(torch.zeros(obs["ict_mask"].shape, device=device))
+            tokens.append(self.ict_proj(obs["observation.ict"]) + self.stream[1])
+            valid.append(obs["observation.ict_mask"])
+            spotlight.append(torch.zeros(obs["observation.ict_mask"].shape, device=device))
         if self.cfg.use_image:
-            image = obs["image"].permute(0, 3, 1, 2).float().div_(255.0)
-            image = (image - _IMAGE_MEAN) / _IMAGE_STD
+            image = obs["observation.image"].permute(0, 3, 1, 2).float().div_(255.0)
+            image = (image - IMAGE_MEAN) / IMAGE_STD
             patches = self.patch(image).flatten(2).transpose(1, 2)  # (B, rows * cols, D)
             tokens.append(patches + self.image_pos + self.stream[2])
             valid.append(torch.ones(patches.shape[:2], dtype=torch.bool, device=device))
@@ -217,14 +217,14 @@ class PolicyModel(nn.Module):
     def _spotlight(self, obs: dict[str, Tensor]) -> Tensor:
         """(B, patches) log w(u, v) of eq. region_attention; 0 when off or no anchor."""
         if not self.cfg.region_attention:
-            return torch.zeros(
-                obs["ict"].shape[0], len(self.patch_centres), device=obs["ict"].device
-            )
+            ict = obs["observation.ict"]
+            return torch.zeros(ict.shape[0], len(self.patch_centres), device=ict.device)
+        uv = obs["observation.anchor_uv"]
         aspect = POLICY_IMAGE_WIDTH / POLICY_IMAGE_HEIGHT
-        anchor = obs["anchor_uv"] * torch.tensor([aspect, 1.0], device=obs["anchor_uv"].device)
+        anchor = uv * torch.tensor([aspect, 1.0], device=uv.device)
         d2 = (self.patch_centres[None] - anchor[:, None]).square().sum(-1)
         log_w = -d2 / (2 * torch.exp(2 * self.log_sigma))
-        return log_w * obs["anchor_uv_mask"][:, None].to(log_w.dtype)
+        return log_w * obs["observation.anchor_uv_mask"][:, None].to(log_w.dtype)
 
     def velocity(self, x_t: Tensor, t: Tensor, ctx: Context) -> Tensor:
         """v_theta(x_t, t, s): (B, K, 20) noisy chunk, (B,) flow times -> (B, K, 20)."""

@@ -28,7 +28,6 @@ from tasks.policy.checkpoint import CHECKPOINT, STATE, load_training_state, save
 from tasks.policy.config import PolicyConfig
 from tasks.policy.data import (
     EpochBatches,
-    Normalizer,
     PolicyData,
     load_policy_data,
     make_batch,
@@ -38,6 +37,7 @@ from tasks.policy.data import (
 from tasks.policy.flow_matching import sample_chunk, training_loss
 from tasks.policy.metrics import chunk_metrics
 from tasks.policy.model import PolicyModel
+from tasks.policy.processor import Normalizer
 
 log = logging.getLogger(__name__)
 
@@ -81,7 +81,7 @@ def _to(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch
 
 
 @torch.no_grad()
-def evaluate_policy(
+def offline_metrics(
     model: PolicyModel,
     data: PolicyData,
     norm: Normalizer,
@@ -101,13 +101,14 @@ def evaluate_policy(
             data, norm, frames[start : start + cfg.train.batch_size], None, cfg.augment
         )
         inputs = _to({k: torch.from_numpy(v) for k, v in batch.items()}, device)
+        hands = batch["observation.hand_pos"]  # the origin of relative actions
         x0 = torch.randn(inputs["action"].shape, generator=generator).to(device)
         with _autocast(device):
             ctx = model.encode_context(inputs)
             for prefix, noise in (("", x0), ("plan_", torch.zeros_like(x0))):
                 chunk = sample_chunk(model, ctx, noise, cfg.train.euler_steps).float().cpu()
-                preds[prefix].append(norm.denormalise_actions(chunk.numpy(), batch["hand_pos"]))
-        trues.append(norm.denormalise_actions(batch["action"], batch["hand_pos"]))
+                preds[prefix].append(norm.denormalise_actions(chunk.numpy(), hands))
+        trues.append(norm.denormalise_actions(batch["action"], hands))
         masks.append(batch["action_mask"])
     true, mask = np.concatenate(trues), np.concatenate(masks)
     out: dict[str, float] = {}
@@ -129,7 +130,7 @@ StepCallback = Callable[[int, int, dict[str, float]], None]  # (step, total step
 CheckpointCallback = Callable[[Path, dict[str, Any]], None]  # (checkpoint, metrics row)
 
 
-def train_policy(
+def fit_policy(
     dataset_dir: Path,
     cfg: PolicyConfig,
     run_dir: Path,
@@ -179,7 +180,7 @@ def train_policy(
             "step": step,
             "train_loss": float(np.mean(losses)) if losses else None,
         }
-        row |= evaluate_policy(ema, data, norm, val_frames, cfg, device)
+        row |= offline_metrics(ema, data, norm, val_frames, cfg, device)
         metrics.append(row)
         losses.clear()  # train_loss is the mean since the previous checkpoint
         state = {
