@@ -50,51 +50,51 @@ def _bench() -> None:
     parser.add_argument("--dataset", help="a dataset of synthetic uploads (without --run)")
     parser.add_argument("--demos", type=int, default=FloorParams().demos)
     args = parser.parse_args()
-    registry = Registry.from_settings(get_settings())
-    policy = None
-    dataset_id = args.dataset
-    if args.run:
-        run = training_run(registry, args.run)
-        if run.checkpoint is None:
-            raise HumanEgoError(f"--run {args.run}: no checkpoint yet")
-        dataset_id, policy = run.dataset_id, Policy.load(run.checkpoint)
-    if dataset_id is None:
-        raise HumanEgoError("give --run RUN or --dataset ID")
-    val_samples = (policy.config if policy else PolicyConfig()).train.val_max_samples
-    dataset = open_registered_dataset(registry, dataset_id)
-    data = load_policy_data(dataset.path)
-    rows = validation_frames(data, val_samples)
-    table = dataset.frames.to_table(columns=["index", "episode_index", "frame_index"])
-    table = table.sort_by("index")
-    episode_of = table.column("episode_index").to_numpy()[rows]
-    frame_of = table.column("frame_index").to_numpy()[rows]
-    episodes = dataset.episodes.to_pydict()
-    synth = SynthParams()
-    params = FloorParams(demos=args.demos)
-    rng = np.random.default_rng(0)
-    shape = (len(params.radii), len(rows))
-    mean, sampled = np.full(shape, np.nan), np.full(shape, np.nan)
-    for e in np.unique(episode_of):
-        k = episodes["episode_index"].index(int(e))
-        recording = registry.recording(episodes["recording_id"][k])
-        upload = upload_episode_seed(recording.original_name) if recording else None
-        if upload is None:
-            raise HumanEgoError(f"dataset {dataset_id}: episode {e} is not a synthetic upload")
-        here = episode_of == e
-        floors = chunk_floor(
-            *upload,
-            episodes["first_frame"][k] + frame_of[here],
-            rng,
-            fps=synth.fps,
-            horizon=CHUNK_SIZE,
-            params=params,
-            condition=synth.condition,
-            demo_params=synth.demo,
-            end=episodes["last_frame"][k] + 1,
-        )
-        for r, floor in enumerate(floors.values()):
-            mean[r, here], sampled[r, here] = floor.mean_m, floor.sampled_m
-        print(f"episode {e} ({recording.original_name}): {here.sum()} frames", flush=True)
+    with Registry.from_settings(get_settings()) as registry:
+        policy = None
+        dataset_id = args.dataset
+        if args.run:
+            run = training_run(registry, args.run)
+            if run.checkpoint is None:
+                raise HumanEgoError(f"--run {args.run}: no checkpoint yet")
+            dataset_id, policy = run.dataset_id, Policy.load(run.checkpoint)
+        if dataset_id is None:
+            raise HumanEgoError("give --run RUN or --dataset ID")
+        val_samples = (policy.config if policy else PolicyConfig()).train.val_max_samples
+        dataset = open_registered_dataset(registry, dataset_id)
+        data = load_policy_data(dataset.path)
+        rows = validation_frames(data, val_samples)
+        table = dataset.frames.to_table(columns=["index", "episode_index", "frame_index"])
+        table = table.sort_by("index")
+        episode_of = table.column("episode_index").to_numpy()[rows]
+        frame_of = table.column("frame_index").to_numpy()[rows]
+        episodes = dataset.episodes.to_pydict()
+        synth = SynthParams()
+        params = FloorParams(demos=args.demos)
+        rng = np.random.default_rng(0)
+        shape = (len(params.radii), len(rows))
+        mean, sampled = np.full(shape, np.nan), np.full(shape, np.nan)
+        for e in np.unique(episode_of):
+            k = episodes["episode_index"].index(int(e))
+            recording = registry.recording(episodes["recording_id"][k])
+            upload = upload_episode_seed(recording.original_name) if recording else None
+            if upload is None:
+                raise HumanEgoError(f"dataset {dataset_id}: episode {e} is not a synthetic upload")
+            here = episode_of == e
+            floors = chunk_floor(
+                *upload,
+                episodes["first_frame"][k] + frame_of[here],
+                rng,
+                fps=synth.fps,
+                horizon=CHUNK_SIZE,
+                params=params,
+                condition=synth.condition,
+                demo_params=synth.demo,
+                end=episodes["last_frame"][k] + 1,
+            )
+            for r, floor in enumerate(floors.values()):
+                mean[r, here], sampled[r, here] = floor.mean_m, floor.sampled_m
+            print(f"episode {e} ({recording.original_name}): {here.sum()} frames", flush=True)
     print(
         f"dataset {dataset_id}: {len(rows)} validation frames, {args.demos} demonstrations "
         "per scene; floors and the run's errors over the frames each kernel radius covers"

@@ -28,37 +28,36 @@ def _timed(fn, *args):
 
 
 def _register(settings, path: Path, task: str) -> str:
-    from storage.registry import Registry
-    from storage.registry.models import Recording
+    from storage.registry import RecordingRow, Registry
 
     recording_id = hashlib.sha256(str(path).encode()).hexdigest()
-    registry = Registry.from_settings(settings)
-    registry.save_recording(
-        Recording(
-            id=recording_id,
-            task=task,
-            status="accepted",
-            kind="frames",
-            device="bench",
-            frames=None,
-            duration_s=None,
-            error=None,
-            original_name=path.name,
-            raw_path=str(path),
+    with Registry.from_settings(settings) as registry:
+        registry.save_recording(
+            RecordingRow(
+                id=recording_id,
+                task=task,
+                status="accepted",
+                kind="frames",
+                device="bench",
+                frames=None,
+                duration_s=None,
+                error=None,
+                original_name=path.name,
+                raw_path=str(path),
+            )
         )
-    )
-    registry.close()
     return recording_id
 
 
 def main(argv: list[str] | None = None) -> None:
     from prefect import flow
 
-    from flows.prefect_local import local_prefect
-    from flows.preprocess import PreprocessParams, preprocess
+    from flows.preprocess import preprocess
+    from flows.service.local_server import use_server
     from schemas.task_specs import get_task_spec
     from storage.settings import get_settings
     from tasks import pipeline
+    from tasks.pipeline import PreprocessParams
     from tasks.recordings import open_recording
 
     argv = sys.argv[1:] if argv is None else argv
@@ -122,8 +121,8 @@ def main(argv: list[str] | None = None) -> None:
     os.environ["HUMANEGO_DATA_DIR"] = str(work / "flow")
     settings = get_settings()
     _register(settings, path, "serve_bread")
-    with local_prefect(settings):
-        flow(name="warm-up")(lambda: None)()  # start the temporary Prefect server first
+    with use_server():  # a local server, started before the timings
+        flow(name="warm-up")(lambda: None)()
         _, cold_s = _timed(preprocess, "serve_bread", None, None)
         _, warm_s = _timed(preprocess, "serve_bread", None, None)
     print(

@@ -19,7 +19,11 @@ x-humanego: &humanego
     HUMANEGO_LOCAL_DIR: /data
     HUMANEGO_DATABASE_URL: postgresql+psycopg://humanego:humanego@postgres:5432/humanego
     HUMANEGO_TASK_RUNNER: ${HUMANEGO_TASK_RUNNER:-threads}
+    # Prefect's basic auth: every client reads the credentials from the secret's file.
+    HUMANEGO_SERVER_AUTH_FILE: /run/secrets/prefect_auth
     MUJOCO_GL: egl
+  secrets:
+    - prefect_auth
   volumes:
     - data:/data
   depends_on:
@@ -45,7 +49,11 @@ services:
 
   prefect-server:
     <<: *humanego
-    command: ["prefect", "server", "start", "--host", "0.0.0.0", "--port", "4200"]
+    # The server reads its credentials from the secret, never from a command line.
+    command:
+      - sh
+      - -c
+      - PREFECT_SERVER_API_AUTH_STRING="$$(cat /run/secrets/prefect_auth)" exec prefect server start --host 0.0.0.0 --port 4200
     environment:
       <<: *env
       PREFECT_SERVER_DATABASE_CONNECTION_URL: postgresql+asyncpg://humanego:humanego@postgres:5432/prefect
@@ -69,6 +77,11 @@ services:
   watcher:
     <<: *humanego
     command: ["humanego", "watch"]
+
+secrets:
+  prefect_auth:
+    # One line, user:password; create it before `up` (docker/README.md), keep it out of git.
+    file: ${HUMANEGO_PREFECT_AUTH_FILE:-./prefect_auth.secret}
 
 volumes:
   data:

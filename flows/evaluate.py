@@ -1,27 +1,35 @@
-"""The evaluate flow: a trained run (or the scripted oracle) -> N simulated trials of a task
-under one condition -> one evaluation in the registry (DESIGN.md 1, 4.6; paper section 4.3).
-The work is `sim_eval.evaluate.run_evaluation`; this flow resolves the run, runs the trials and
-writes the row.
+"""The evaluate flow: a trained run (or the scripted oracle) -> N simulated trials of a robot task
+under one condition -> one evaluation in the registry (DESIGN.md 1, 4.6; paper section 4.3),
+published with the leaderboard of every evaluated run.
+
+The work is `sim_eval.evaluate.run_evaluation`; its tasks are its own steps (the rule:
+tasks/pipeline.py). Every parameter of the trials is one model, `EvalParams`, which the CLI's
+`--set` and the deployment's form both fill.
 """
 
 from __future__ import annotations
 
+from typing import Literal
+
 from prefect import flow, get_run_logger, task
+from prefect.artifacts import create_table_artifact
+from prefect.cache_policies import NO_CACHE
 from tqdm import tqdm
 
-from sim_eval.controller import ControllerParams
 from sim_eval.evaluate import AgentSpec, EvalParams, EvaluationSummary, run_evaluation
-from sim_eval.frontend import FrontendParams
-from storage.evaluations import new_evaluation_id, save_evaluation
+from storage.best_runs import best_runs
+from storage.evaluations import evaluation, evaluations, new_evaluation_id, save_evaluation
 from storage.registry import Registry
-from storage.registry.models import Evaluation
+from storage.registry.models import BestRun, Evaluation
 from storage.settings import get_settings
 from storage.training_runs import training_run
+from tasks.artifacts import artifact_key, evaluation_rows, leaderboard_rows
 
 ORACLE_RUN_ID = "oracle"
+PolicyKind = Literal["trained", "oracle"]
 
 
-@task(name="simulate-trials")
+@task(name="simulate-trials", cache_policy=NO_CACHE)
 def simulate_trials_task(spec: AgentSpec, params: EvalParams, out_dir: str) -> EvaluationSummary:
     from pathlib import Path
 
@@ -41,12 +49,11 @@ def simulate_trials_task(spec: AgentSpec, params: EvalParams, out_dir: str) -> E
         bar.close()
 
 
-@task(name="register-evaluation")
+@task(name="register-evaluation", cache_policy=NO_CACHE)
 def register_evaluation_task(
     evaluation_id: str, run_id: str, spec: AgentSpec, params: EvalParams, out_dir: str,
     summary: EvaluationSummary,
 ) -> dict:  # fmt: skip
-    registry = Registry.from_settings(get_settings())
     row = Evaluation(
         id=evaluation_id,
         run_id=run_id,
@@ -74,46 +81,48 @@ def register_evaluation_task(
         ),
         out_dir=out_dir,
     )
-    save_evaluation(registry, row)
-    out = row.as_row()
-    registry.close()
-    return out
+    with Registry.from_settings(get_settings()) as registry:
+        save_evaluation(registry, row)
+    return row.as_row()
+
+
+@task(name="publish-evaluation", cache_policy=NO_CACHE)
+def publish_evaluation_task(evaluation_id: str) -> None:
+    with Registry.from_settings(get_settings()) as registry:
+        row = evaluation(registry, evaluation_id)
+        everything, best = evaluations(registry), best_runs(registry)
+    create_table_artifact(
+        key=artifact_key("evaluation", row.task),
+        table=evaluation_rows([row]),
+        description=f"simulated evaluation of {row.run_id} ({row.condition})",
+    )
+    publish_leaderboard(everything, best)
+
+
+def publish_leaderboard(everything: list[Evaluation], best: dict[str, BestRun]) -> None:
+    create_table_artifact(
+        key="leaderboard",
+        table=leaderboard_rows(everything, best),
+        description="every evaluated run of the registry, by mean success over conditions",
+    )
 
 
 @flow(name="evaluate")
 def evaluate(
     run_id: str = ORACLE_RUN_ID,
-    task_name: str = "serve_bread",
-    trials: int = 40,
-    condition: str = "nominal",
-    policy: str = "trained",
-    first_seed: int = 0,
-    workers: int = 1,
-    plan_every: int = 1,
-    controller: ControllerParams | None = None,
-    frontend: FrontendParams | None = None,
+    policy: PolicyKind = "trained",
+    params: EvalParams | None = None,
 ) -> dict:
-    """Evaluate a run's policy (or the oracle: policy="oracle") zero-shot on the simulated
-    robot, through `controller` and `frontend` (default: their defaults); returns the registry
-    row."""
+    """Evaluate a run's policy (or the scripted oracle: policy="oracle") zero-shot on the
+    simulated robot (`params`: robot task, condition, trials, seeds, controller, frontend);
+    returns the registry row."""
     settings = get_settings()
+    params = params or EvalParams()
     if policy == "oracle":
         spec = AgentSpec(kind="oracle")
     else:
-        registry = Registry.from_settings(settings)
-        run = training_run(registry, run_id)
-        registry.close()
-        spec = AgentSpec(kind="trained", run_dir=run.run_dir)
-    params = EvalParams(
-        task=task_name,
-        condition=condition,
-        trials=trials,
-        first_seed=first_seed,
-        workers=workers,
-        plan_every=plan_every,
-        controller=controller or ControllerParams(),
-        frontend=frontend or FrontendParams(),
-    )
+        with Registry.from_settings(settings) as registry:
+            spec = AgentSpec(kind="trained", run_dir=training_run(registry, run_id).run_dir)
     evaluation_id = new_evaluation_id()
     out_dir = str(settings.path("evals") / evaluation_id)
     summary = simulate_trials_task(spec, params, out_dir)
@@ -123,4 +132,5 @@ def evaluate(
         row["successes"], row["trials"], 100 * row["success_rate"], 100 * row["ci_low"],
         100 * row["ci_high"], row["failures"],
     )  # fmt: skip
+    publish_evaluation_task(evaluation_id)
     return row

@@ -3,34 +3,34 @@
 Per recording: decode -> phases, retarget -> objects -> rows (latching, tokens) -> visual,
 each a cached task (tasks/pipeline.py); then one dataset over every recording that got
 through. A recording whose stage raises a HumanEgoError (no manipulation phase, hands never
-tracked, an object not found) is reported with its reason and left out.
+tracked, an object not found) is reported with its reason and left out. Recordings fan out
+over the task runner the settings select (HUMANEGO_TASK_RUNNER: threads, Dask or Ray).
 """
 
 from __future__ import annotations
 
 import logging
 
-from prefect import flow, get_run_logger
+from prefect import flow, get_run_logger, task
+from prefect.artifacts import create_markdown_artifact
+from prefect.cache_policies import NO_CACHE
 from prefect.futures import PrefectFuture
-from prefect.task_runners import ThreadPoolTaskRunner
-from pydantic import BaseModel, Field
 
-from schemas.errors import HumanEgoError, NotFoundError
+from flows.service.settings import get_service_settings, task_runner
+from schemas.errors import HumanEgoError, StorageError
 from schemas.task_specs import get_task_spec
 from storage.artefacts import ArtefactStore
 from storage.datasets import open_stored_dataset, register_dataset
 from storage.registry import Registry
-from storage.registry.models import Recording
+from storage.registry.models import RecordingRow
 from storage.settings import get_settings
-from tasks.decode import DecodeParams
-from tasks.objects import ObjectParams
-from tasks.phases import PhaseParams
+from tasks.artifacts import artifact_key, dataset_markdown
 from tasks.pipeline import (
     STAGES,
     VISUAL,
-    DatasetParams,
     ObjectStageParams,
-    RowParams,
+    PreprocessParams,
+    PreprocessSummary,
     RowStageParams,
     dataset_task,
     decode_task,
@@ -38,13 +38,9 @@ from tasks.pipeline import (
     phases_task,
     retarget_task,
     rows_task,
+    select_recordings,
     visual_task,
 )
-from tasks.retarget import RetargetParams
-from tasks.visual import VisualParams
-
-# Two cores here; recordings fan out over this many threads (DESIGN.md 11: bound the pool).
-MAX_WORKERS = 2
 
 
 class _NoTracebackForBadInput(logging.Filter):
@@ -60,50 +56,8 @@ class _NoTracebackForBadInput(logging.Filter):
 _BAD_INPUT_FILTER = _NoTracebackForBadInput()
 
 
-class PreprocessParams(BaseModel, frozen=True):
-    """Every stage's parameters (paper defaults); a change reruns that stage and later ones."""
-
-    decode: DecodeParams = Field(default_factory=DecodeParams)
-    phases: PhaseParams = Field(default_factory=PhaseParams)
-    retarget: RetargetParams = Field(default_factory=RetargetParams)
-    objects: ObjectParams = Field(default_factory=ObjectParams)
-    rows: RowParams = Field(default_factory=RowParams)
-    visual: VisualParams = Field(default_factory=VisualParams)
-    dataset: DatasetParams = Field(default_factory=DatasetParams)
-
-
-class PreprocessSummary(BaseModel):
-    task: str
-    dataset_id: str | None = None  # None when every recording failed
-    dataset_path: str | None = None
-    episodes: int = 0
-    frames: int = 0
-    recordings: list[str] = []  # the recordings in the dataset
-    failures: dict[str, str] = {}  # recording id -> reason it was left out
-
-
-def select_recordings(
-    registry: Registry, task: str | None, recording_id: str | None
-) -> tuple[str, list[Recording]]:
-    """The accepted recordings of a task, or the one recording asked for."""
-    if (task is None) == (recording_id is None):
-        raise HumanEgoError("preprocess: give exactly one of --task or --recording")
-    if recording_id is not None:
-        row = registry.recording(recording_id)
-        if row is None:
-            raise NotFoundError(f"recording {recording_id!r}: not in the registry")
-        if row.status != "accepted":
-            raise HumanEgoError(f"recording {recording_id!r}: {row.status} ({row.error})")
-        return row.task, [row]
-    get_task_spec(task)
-    rows = registry.recordings(task=task, status="accepted")
-    if not rows:
-        raise NotFoundError(f"task {task!r}: no accepted recordings in the registry")
-    return task, rows
-
-
 def submit_stages(
-    recording: Recording, params: PreprocessParams, store: ArtefactStore
+    recording: RecordingRow, params: PreprocessParams, store: ArtefactStore
 ) -> list[PrefectFuture]:
     """One recording's stage tasks, in STAGES order, each fed its inputs' futures."""
     spec = get_task_spec(recording.task)
@@ -125,6 +79,8 @@ def stage_keys_or_reason(futures: list[PrefectFuture]) -> dict[str, str] | str:
         future.wait()
         if future.state.is_failed() or future.state.is_crashed():
             error = future.result(raise_on_failure=False)
+            if isinstance(error, StorageError):
+                raise error  # a full or read-only disk stops the run: no recording's fault
             if isinstance(error, HumanEgoError):
                 return str(error)
             if isinstance(error, BaseException):
@@ -133,20 +89,37 @@ def stage_keys_or_reason(futures: list[PrefectFuture]) -> dict[str, str] | str:
     return {stage.name: f.result() for stage, f in zip(STAGES, futures, strict=True)}
 
 
-@flow(name="preprocess", task_runner=ThreadPoolTaskRunner(max_workers=MAX_WORKERS))
+@task(name="publish-dataset", cache_policy=NO_CACHE)
+def publish_dataset_task(summary: PreprocessSummary) -> None:
+    create_markdown_artifact(
+        key=artifact_key("dataset", summary.task),
+        markdown=dataset_markdown(summary),
+        description=f"{summary.episodes} episodes from {len(summary.recordings)} recordings",
+    )
+
+
+@flow(name="preprocess", task_runner=task_runner(get_service_settings()))
 def preprocess(
     task: str | None = None,
     recording_id: str | None = None,
     params: PreprocessParams | None = None,
 ) -> PreprocessSummary:
-    """Build (or find) the dataset of a task's recordings, or of one recording."""
+    """Build (or find) the dataset of a robot task's accepted recordings, or of one recording
+    (`params`: every stage's parameters; a change reruns that stage and those after it)."""
     logging.getLogger("prefect.task_runs").addFilter(_BAD_INPUT_FILTER)  # once: same object
-    logger = get_run_logger()
     params = params or PreprocessParams()
+    summary = build_dataset(task, recording_id, params)
+    publish_dataset_task(summary)
+    return summary
+
+
+def build_dataset(
+    task: str | None, recording_id: str | None, params: PreprocessParams
+) -> PreprocessSummary:
+    logger = get_run_logger()
     settings = get_settings()
     store = ArtefactStore.from_settings(settings)
-    registry = Registry.from_settings(settings)
-    try:
+    with Registry.from_settings(settings) as registry:
         task_name, recordings = select_recordings(registry, task, recording_id)
         chains = {rec.id: submit_stages(rec, params, store) for rec in recordings}
         keys: dict[str, dict[str, str]] = {}
@@ -191,5 +164,3 @@ def preprocess(
             recordings=sorted(keys),
             failures=failures,
         )
-    finally:
-        registry.close()

@@ -70,6 +70,7 @@ SERVE_BREAD = TaskSpec(
 )
 
 TASK_SPECS: dict[str, TaskSpec] = {spec.name: spec for spec in (SERVE_BREAD,)}
+DEFAULT_TASK = SERVE_BREAD.name  # what commands and flows run when no task is named
 
 
 def get_task_spec(name: str) -> TaskSpec:

@@ -42,5 +42,8 @@ $humanego train --dataset "$dataset_id" --profile cpu-small $train_set
 $humanego runs
 run_id=$($humanego runs --json | json_field id)
 echo "== evaluate run $run_id zero-shot in simulation ($trials trials)"
-$humanego evaluate --run "$run_id" --task serve_bread --trials "$trials" --plan-every "$plan_every" --workers 2
+$humanego evaluate --run "$run_id" --task serve_bread --trials "$trials" --workers 2 \
+  --set plan_every="$plan_every"
 $humanego evals
+# The flow-running commands shared one local Prefect server; stop it rather than let it idle.
+$humanego server stop

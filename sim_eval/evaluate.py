@@ -29,6 +29,7 @@ from pydantic import BaseModel, Field
 
 from schemas.errors import HumanEgoError
 from schemas.geometry import rot6d_from_matrix
+from schemas.task_specs import DEFAULT_TASK
 from sim_eval.controller import Chunk, ChunkController, ControllerParams
 from sim_eval.env import EnvParams, RobotCommand, RobotEnv, RobotObservation
 from sim_eval.frontend import (
@@ -142,7 +143,7 @@ class AgentSpec(BaseModel):
 
 
 class EvalParams(BaseModel):
-    task: str = "serve_bread"
+    task: str = DEFAULT_TASK
     condition: str = "nominal"
     trials: int = Field(40, ge=1)  # 40 trials per condition (appendix D.2)
     first_seed: int = 0

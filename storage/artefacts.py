@@ -15,12 +15,10 @@ import json
 import shutil
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from prefect.cache_policies import CachePolicy
-from prefect.context import TaskRunContext
 from pydantic import BaseModel
 
 from storage.location import LocalFolder, Location, disk_faults
@@ -58,31 +56,6 @@ class StageSpec:
                 f"stage {self.name}: expected inputs {self.inputs}, got {tuple(inputs)}"
             )
         return artefact_key(self.name, self.version, inputs, params)
-
-    @property
-    def cache_policy(self) -> ArtefactCachePolicy:
-        return ArtefactCachePolicy(stage=self)
-
-
-@dataclass
-class ArtefactCachePolicy(CachePolicy):
-    """Prefect cache key = the artefact key (never RUN_ID or the flow run), so hits span runs.
-
-    The task must take `params` (the stage's pydantic parameters) and one `str` argument per
-    name in `stage.inputs`. The key names the record file inside the artefact folder.
-    """
-
-    stage: StageSpec = field(default_factory=lambda: StageSpec("", "", ()))
-
-    def compute_key(
-        self,
-        task_ctx: TaskRunContext,
-        inputs: dict[str, Any],
-        flow_parameters: dict[str, Any],
-        **kwargs: Any,
-    ) -> str:
-        key = self.stage.key(inputs["params"], **{name: inputs[name] for name in self.stage.inputs})
-        return f"{self.stage.name}/{key}/{PREFECT_RECORD}"
 
 
 class ArtefactStore:

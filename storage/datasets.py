@@ -25,8 +25,6 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.dataset as pads
 import pyarrow.parquet as pq
-from prefect.cache_policies import CachePolicy
-from prefect.context import TaskRunContext
 from pydantic import BaseModel
 from sqlalchemy import select
 
@@ -42,7 +40,7 @@ from schemas.constants import (
 )
 from schemas.dataset import EPISODE_SCHEMA, FRAME_SCHEMA, DatasetInfo, FeatureInfo, check_schema
 from schemas.errors import HumanEgoError, NotFoundError
-from storage.artefacts import PREFECT_RECORD, artefact_key
+from storage.artefacts import artefact_key
 from storage.location import LocalFolder, Location, disk_fault
 from storage.registry import DatasetRow, Registry
 from storage.settings import get_settings
@@ -127,25 +125,6 @@ def dataset_id(task: str, recording_keys: Mapping[str, str], params: BaseModel) 
     An unchanged rebuild gets the same id and so finds the dataset it built before.
     """
     return f"{task}-{artefact_key('dataset', DATASET_VERSION, recording_keys, params)[:16]}"
-
-
-@dataclass
-class DatasetCachePolicy(CachePolicy):
-    """Prefect cache key of the dataset build: its content-addressed id.
-
-    The task takes `task_name`, `recording_keys` (recording id -> last stage key) and `params`;
-    its result storage is the datasets folder, so the record lives inside the dataset it names.
-    """
-
-    def compute_key(
-        self,
-        task_ctx: TaskRunContext,
-        inputs: dict[str, Any],
-        flow_parameters: dict[str, Any],
-        **kwargs: Any,
-    ) -> str:
-        ds_id = dataset_id(inputs["task_name"], inputs["recording_keys"], inputs["params"])
-        return f"{ds_id}/{PREFECT_RECORD}"
 
 
 class _RunningStats:

@@ -12,6 +12,11 @@ Each task returns its artefact key; its Prefect cache key is that artefact key (
 artefacts.py), so an unchanged rerun is all cache hits and a changed parameter reruns only its
 stage and those downstream of it. Every task is idempotent: an artefact already on disk (a
 killed run, a lost Prefect record) is reused, not rebuilt.
+
+Where Prefect tasks live (one rule for the project): a cached stage is a task here, beside its
+loader; every other task is a step of exactly one flow and lives in that flow's module
+(flows/<verb>.py), just above the flow. Either way a task is a few lines over a pure function
+that tests call directly.
 """
 
 from __future__ import annotations
@@ -30,10 +35,13 @@ from prefect import task
 from pydantic import BaseModel, Field
 
 from schemas.constants import PALM_CENTER
-from schemas.errors import StageError
-from schemas.task_specs import TaskSpec
+from schemas.errors import HumanEgoError, NotFoundError, StageError
+from schemas.task_specs import TaskSpec, get_task_spec
 from storage.artefacts import ArtefactStore, StageSpec
-from storage.datasets import DatasetCachePolicy, DatasetWriter, EpisodeMeta, dataset_id
+from storage.cache_policies import ArtefactCachePolicy, DatasetCachePolicy
+from storage.datasets import DatasetWriter, EpisodeMeta, dataset_id
+from storage.registry import Registry
+from storage.registry.models import RecordingRow
 from storage.settings import get_settings
 from tasks.dataset import (
     ROWS_VERSION,
@@ -103,7 +111,7 @@ def artefact_path(stage: StageSpec, key: str) -> Path:
 # --- decode -------------------------------------------------------------------------------------
 
 
-@task(name="decode", cache_policy=DECODE.cache_policy)
+@task(name="decode", cache_policy=ArtefactCachePolicy(stage=DECODE))
 def decode_task(recording_id: str, recording_path: str, params: DecodeParams) -> str:
     key = DECODE.key(params, recording_id=recording_id)
     return _build(
@@ -122,7 +130,7 @@ def load_decoded(decode_key: str) -> DecodedRecording:
 # --- phases -------------------------------------------------------------------------------------
 
 
-@task(name="phases", cache_policy=PHASES.cache_policy)
+@task(name="phases", cache_policy=ArtefactCachePolicy(stage=PHASES))
 def phases_task(decode_key: str, params: PhaseParams) -> str:
     def write(folder: Path) -> None:
         arrays = load_decoded(decode_key).arrays
@@ -149,7 +157,7 @@ def load_phases(phases_key: str) -> PhaseResult:
 # --- retarget -----------------------------------------------------------------------------------
 
 
-@task(name="retarget", cache_policy=RETARGET.cache_policy)
+@task(name="retarget", cache_policy=ArtefactCachePolicy(stage=RETARGET))
 def retarget_task(decode_key: str, params: RetargetParams) -> str:
     def write(folder: Path) -> None:
         arrays = load_decoded(decode_key).arrays
@@ -175,7 +183,7 @@ def load_retarget(retarget_key: str) -> RetargetResult:
 # --- objects ------------------------------------------------------------------------------------
 
 
-@task(name="objects", cache_policy=OBJECTS.cache_policy)
+@task(name="objects", cache_policy=ArtefactCachePolicy(stage=OBJECTS))
 def objects_task(decode_key: str, phases_key: str, params: ObjectStageParams) -> str:
     """Object world poses from the scene sweep before the first manipulation frame (E.1)."""
 
@@ -235,7 +243,7 @@ def load_objects(objects_key: str) -> ObjectSweep:
 # --- rows (latching, tokens, actions, 2D trace) -------------------------------------------------
 
 
-@task(name="rows", cache_policy=ROWS.cache_policy)
+@task(name="rows", cache_policy=ArtefactCachePolicy(stage=ROWS))
 def rows_task(
     decode_key: str, phases_key: str, retarget_key: str, objects_key: str, params: RowStageParams
 ) -> str:
@@ -289,7 +297,7 @@ _IMAGES_SCHEMA = pa.schema(
 )
 
 
-@task(name="visual", cache_policy=VISUAL.cache_policy)
+@task(name="visual", cache_policy=ArtefactCachePolicy(stage=VISUAL))
 def visual_task(decode_key: str, objects_key: str, rows_key: str, params: VisualParams) -> str:
     """Policy images of every kept frame (paper 3.2), one Parquet file of JPEGs."""
 
@@ -373,3 +381,51 @@ def dataset_task(
         }
         writer.finish(task_name, sorted(recording_keys), flat_keys, stage_params, fps)
     return ds_id
+
+
+# --- the whole chain ----------------------------------------------------------------------------
+
+
+class PreprocessParams(BaseModel, frozen=True):
+    """Every stage's parameters (paper defaults); a change reruns that stage and later ones.
+
+    `humanego preprocess --set retarget.closed_below=0.6` sets one (schemas/overrides.py).
+    """
+
+    decode: DecodeParams = Field(default_factory=DecodeParams)
+    phases: PhaseParams = Field(default_factory=PhaseParams)
+    retarget: RetargetParams = Field(default_factory=RetargetParams)
+    objects: ObjectParams = Field(default_factory=ObjectParams)
+    rows: RowParams = Field(default_factory=RowParams)
+    visual: VisualParams = Field(default_factory=VisualParams)
+    dataset: DatasetParams = Field(default_factory=DatasetParams)
+
+
+class PreprocessSummary(BaseModel):
+    task: str
+    dataset_id: str | None = None  # None when every recording failed
+    dataset_path: str | None = None
+    episodes: int = 0
+    frames: int = 0
+    recordings: list[str] = []  # the recordings in the dataset
+    failures: dict[str, str] = {}  # recording id -> reason it was left out
+
+
+def select_recordings(
+    registry: Registry, task: str | None, recording_id: str | None
+) -> tuple[str, list[RecordingRow]]:
+    """The accepted recordings of a task, or the one recording asked for."""
+    if (task is None) == (recording_id is None):
+        raise HumanEgoError("preprocess: give exactly one of --task or --recording")
+    if recording_id is not None:
+        row = registry.recording(recording_id)
+        if row is None:
+            raise NotFoundError(f"recording {recording_id!r}: not in the registry")
+        if row.status != "accepted":
+            raise HumanEgoError(f"recording {recording_id!r}: {row.status} ({row.error})")
+        return row.task, [row]
+    get_task_spec(task)
+    rows = registry.recordings(task=task, status="accepted")
+    if not rows:
+        raise NotFoundError(f"task {task!r}: no accepted recordings in the registry")
+    return task, rows

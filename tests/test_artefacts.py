@@ -12,6 +12,7 @@ from pydantic import BaseModel
 
 from schemas.errors import StorageError
 from storage.artefacts import PREFECT_RECORD, ArtefactStore, StageSpec, artefact_key
+from storage.cache_policies import ArtefactCachePolicy
 from storage.location import RemoteFolder
 
 
@@ -121,7 +122,7 @@ def test_object_store_write_appears_whole_and_another_machine_reads_it(tmp_path)
 calls: list[str] = []
 
 
-@task(cache_policy=UP.cache_policy)
+@task(cache_policy=ArtefactCachePolicy(stage=UP))
 def up_task(recording_id: str, params: Params) -> str:
     key = UP.key(params, recording_id=recording_id)
     calls.append("up")
@@ -130,7 +131,7 @@ def up_task(recording_id: str, params: Params) -> str:
     return key
 
 
-@task(cache_policy=DOWN.cache_policy)
+@task(cache_policy=ArtefactCachePolicy(stage=DOWN))
 def down_task(up_key: str, params: Params) -> str:
     key = DOWN.key(params, up_key=up_key)
     calls.append("down")

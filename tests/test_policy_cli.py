@@ -29,10 +29,9 @@ TINY = [
 def test_cli_trains_a_registered_dataset_and_lists_the_run(
     prefect_harness: None, data_settings: Settings, small_dataset: Path
 ) -> None:
-    registry = Registry.from_settings(data_settings)
     dataset = open_dataset(small_dataset)
-    register_dataset(registry, dataset)
-    registry.close()
+    with Registry.from_settings(data_settings) as registry:
+        register_dataset(registry, dataset)
     args = ["train", "--dataset", dataset.info.id, "--profile", "cpu-small"]
     for item in TINY:
         args += ["--set", item]

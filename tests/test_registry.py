@@ -11,7 +11,7 @@ from sqlalchemy.exc import IntegrityError
 
 from schemas.errors import StorageError
 from storage.registry import RecordingRow, Registry
-from storage.registry.db import MIGRATIONS_DIR, alembic_config
+from storage.registry.db import HEAD_REVISION, MIGRATIONS_DIR, alembic_config
 from storage.settings import Settings
 
 
@@ -37,7 +37,7 @@ def _head() -> str:
 
 
 def test_registry_opens_at_the_newest_migration(registry: Registry) -> None:
-    assert registry.revision() == _head()
+    assert registry.revision() == _head() == HEAD_REVISION  # a new migration moves the constant
     assert "recordings" in inspect(registry.engine).get_table_names()
 
 

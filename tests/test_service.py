@@ -27,15 +27,16 @@ from prefect.deployments import run_deployment
 from prefect.settings import PREFECT_API_URL, temporary_settings
 from prefect.utilities.callables import parameter_schema
 
-from flows.deployments import build_deployments
+from flows.deployments import EVALUATE, INGEST, NIGHTLY, PREPROCESS, TRAIN, build_deployments
+from flows.evaluate import evaluate
+from flows.preprocess import preprocess
 from flows.retrain import retrain_and_evaluate
-from flows.service_flows import INGEST, NIGHTLY, PREPROCESS, preprocess_task
-from flows.service_settings import ServiceSettings
-from flows.watcher import InboxWatcher, unbuilt_tasks
+from flows.service.settings import ServiceSettings
+from flows.service.watcher import InboxWatcher, unbuilt_tasks
 from storage.best_runs import best_runs
 from storage.datasets import registered_datasets
 from storage.evaluations import evaluations
-from storage.registry import Recording, Registry
+from storage.registry import RecordingRow, Registry
 from tasks.ingest import Upload
 
 ROOT = Path(__file__).parents[1]
@@ -154,7 +155,7 @@ def service(tmp_path: Path) -> Iterator[Service]:
         svc.kill()
 
 
-def registry_state(registry: Registry) -> tuple[list[Recording], list]:
+def registry_state(registry: Registry) -> tuple[list[RecordingRow], list]:
     return registry.recordings(status="accepted"), registered_datasets(registry)
 
 
@@ -192,26 +193,32 @@ def test_watcher_starts_one_ingest_per_batch_of_complete_uploads(tmp_path: Path)
 
 def test_deployments_have_typed_parameter_forms() -> None:
     deployments = {d.name: d for d in build_deployments(ServiceSettings())}
-    assert {f"{d.flow_name}/{d.name}" for d in deployments.values()} >= {INGEST, PREPROCESS}
-    form = parameter_schema(preprocess_task.fn).model_dump()
-    assert set(form["properties"]) == {"task", "recording_id"}
-    assert form["properties"]["task"]["default"] == "serve_bread"
+    names = {f"{d.flow_name}/{d.name}" for d in deployments.values()}
+    assert names == {INGEST, PREPROCESS, TRAIN, EVALUATE, NIGHTLY}
+    assert deployments["ingest"].parameters == {"preprocess_after": True}
+    # The forms are the same parameter models that `--set` fills on the command line.
+    form = parameter_schema(preprocess.fn).model_dump()
+    assert set(form["properties"]) == {"task", "recording_id", "params"}
+    stages = form["definitions"]["PreprocessParams"]["properties"]
+    assert set(stages) == {"decode", "phases", "retarget", "objects", "rows", "visual", "dataset"}
+    trials = parameter_schema(evaluate.fn).model_dump()["definitions"]
+    assert trials["EvalParams"]["properties"]["trials"]["default"] == 40
+    assert "close_gate" in trials["ControllerParams"]["properties"]
     nightly = parameter_schema(retrain_and_evaluate.fn).model_dump()
-    assert form["properties"]["task"]["default"] == "serve_bread"
-    assert nightly["properties"]["trials"]["type"] == "integer"
+    assert nightly["properties"]["task"]["default"] == "serve_bread"
+    assert "EvalParams" in nightly["definitions"]
     (schedule,) = deployments["nightly"].schedules
     assert schedule.schedule.cron == "0 2 * * *"
 
 
 def test_tasks_whose_recordings_are_in_no_dataset_are_found(tmp_path: Path) -> None:
-    registry = Registry(f"sqlite:///{tmp_path / 'registry.db'}")
-    registry.save_recording(
-        Recording(
-            id="a" * 64, task="serve_bread", status="accepted", original_name="a", raw_path="a"
+    with Registry(f"sqlite:///{tmp_path / 'registry.db'}") as registry:
+        registry.save_recording(
+            RecordingRow(
+                id="a" * 64, task="serve_bread", status="accepted", original_name="a", raw_path="a"
+            )
         )
-    )
-    assert unbuilt_tasks(registry) == ["serve_bread"]
-    registry.close()
+        assert unbuilt_tasks(registry) == ["serve_bread"]
 
 
 def test_compose_file_names_server_database_workers_watcher_and_volumes() -> None:
@@ -244,13 +251,14 @@ def run_three_uploads(service: Service, synthetic_uploads: Callable[..., list[Pa
     started = time.monotonic()
     for upload in uploads:
         drop_upload(upload, service.data_dir / "inbox")
-    registry = Registry(
+    url = (
         service.env.get("HUMANEGO_DATABASE_URL") or f"sqlite:///{service.data_dir / 'registry.db'}"
     )
-    wait_for(lambda: full_dataset(registry, 3), "3 recordings and their dataset", SERVICE_TIMEOUT_S)
-    took = time.monotonic() - started
-    registry.close()
-    return took
+    with Registry(url) as registry:
+        wait_for(
+            lambda: full_dataset(registry, 3), "3 recordings and their dataset", SERVICE_TIMEOUT_S
+        )
+    return time.monotonic() - started
 
 
 @pytest.mark.slow
@@ -265,13 +273,14 @@ def test_three_uploads_become_recordings_and_a_dataset_with_no_other_action(
     # A manual run of the nightly deployment: trains, evaluates, registers, marks the best.
     with temporary_settings({PREFECT_API_URL: service.api}):
         run = run_deployment(
-            NIGHTLY, parameters={"overrides": TINY_TRAINING, "trials": 1}, timeout=900
+            NIGHTLY,
+            parameters={"overrides": TINY_TRAINING, "evaluation": {"trials": 1}},
+            timeout=900,
         )
     assert run.state is not None and run.state.is_completed(), run.state
-    registry = Registry(f"sqlite:///{service.data_dir / 'registry.db'}")
-    (best,) = best_runs(registry).values()
-    assert [e.run_id for e in evaluations(registry)] == [best.run_id]
-    registry.close()
+    with Registry(f"sqlite:///{service.data_dir / 'registry.db'}") as registry:
+        (best,) = best_runs(registry).values()
+        assert [e.run_id for e in evaluations(registry)] == [best.run_id]
     board = httpx.post(
         f"{service.api}/artifacts/latest/filter",
         json={"artifacts": {"key": {"any_": ["leaderboard"]}}},
@@ -349,20 +358,21 @@ def test_a_service_killed_mid_preprocessing_finishes_from_cached_stages_after_a_
     service.start()
     for upload in uploads:
         drop_upload(upload, service.data_dir / "inbox")
-    registry = Registry(f"sqlite:///{service.data_dir / 'registry.db'}")
-    wait_for(lambda: len(stage_artefacts(service.data_dir)) >= 3, "some stages done", 600)
-    assert not registered_datasets(registry)
-    service.kill()
-    before = stage_artefacts(service.data_dir)
+    with Registry(f"sqlite:///{service.data_dir / 'registry.db'}") as registry:
+        wait_for(lambda: len(stage_artefacts(service.data_dir)) >= 3, "some stages done", 600)
+        assert not registered_datasets(registry)
+        service.kill()
+        before = stage_artefacts(service.data_dir)
 
-    service.start()
-    wait_for(lambda: full_dataset(registry, 3), "the dataset after the restart", SERVICE_TIMEOUT_S)
-    after = stage_artefacts(service.data_dir)
-    assert {p: after[p] for p in before} == before  # finished stages were reused, not redone
-    assert len(registry.recordings()) == 3
-    assert len(list((service.data_dir / "raw").iterdir())) == 3
-    assert len({d.id for d in registered_datasets(registry) if len(d.recording_ids) == 3}) == 1
-    registry.close()
+        service.start()
+        wait_for(
+            lambda: full_dataset(registry, 3), "the dataset after the restart", SERVICE_TIMEOUT_S
+        )
+        after = stage_artefacts(service.data_dir)
+        assert {p: after[p] for p in before} == before  # finished stages were reused, not redone
+        assert len(registry.recordings()) == 3
+        assert len(list((service.data_dir / "raw").iterdir())) == 3
+        assert len({d.id for d in registered_datasets(registry) if len(d.recording_ids) == 3}) == 1
     service.stop()
 
 
@@ -441,8 +451,7 @@ def test_a_setting_selects_the_fan_out_task_runner(monkeypatch: pytest.MonkeyPat
     from prefect.task_runners import ThreadPoolTaskRunner
     from prefect_dask import DaskTaskRunner
 
-    from flows.service_flows import task_runner
-    from flows.service_settings import get_service_settings
+    from flows.service.settings import get_service_settings, task_runner
 
     monkeypatch.setenv("HUMANEGO_FANOUT_WORKERS", "3")
     threads = task_runner(get_service_settings())

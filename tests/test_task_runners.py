@@ -15,8 +15,9 @@ import pytest
 from prefect.task_runners import ThreadPoolTaskRunner
 from prefect_dask import DaskTaskRunner
 
-from flows.service_flows import ingest_uploads, preprocess_task, task_runner
-from flows.service_settings import get_service_settings
+from flows.ingest import ingest
+from flows.preprocess import preprocess
+from flows.service.settings import get_service_settings, task_runner
 from schemas.errors import HumanEgoError
 from storage.datasets import registered_datasets
 from storage.registry import Registry
@@ -96,7 +97,8 @@ def test_uploads_fan_out_through_the_selected_runner_into_recordings_and_a_datas
     synthetic_uploads: Callable[..., list[Path]],
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    """The ingest and preprocess flows as the service runs them, with HUMANEGO_TASK_RUNNER."""
+    """The ingest and preprocess flows with HUMANEGO_TASK_RUNNER's runner (a served flow module
+    picks it when it is imported; here it is applied to the already imported flows)."""
     runner_class = {
         "threads": ThreadPoolTaskRunner,
         "dask": DaskTaskRunner,
@@ -114,14 +116,16 @@ def test_uploads_fan_out_through_the_selected_runner_into_recordings_and_a_datas
     for upload in synthetic_uploads(2, seed=11):
         drop_upload(upload, data_settings.inbox_dir)
 
-    ingested = ingest_uploads(preprocess_after=False)
-    built = preprocess_task(task="serve_bread")
+    runner = task_runner(get_service_settings())
+    ingested = ingest.with_options(task_runner=runner)()
+    built = preprocess.with_options(task_runner=task_runner(get_service_settings()))(
+        task="serve_bread"
+    )
 
     assert ingested.accepted == 2, ingested
-    registry = Registry.from_settings(data_settings)
-    recordings = sorted(r.id for r in registry.recordings(status="accepted"))
-    (dataset,) = registered_datasets(registry)
-    registry.close()
+    with Registry.from_settings(data_settings) as registry:
+        recordings = sorted(r.id for r in registry.recordings(status="accepted"))
+        (dataset,) = registered_datasets(registry)
     assert len(recordings) == 2 and built.recordings == recordings, built.failures
     assert sorted(dataset.recording_ids) == recordings and dataset.id == built.dataset_id
     assert built.episodes == 2 and built.frames > 0

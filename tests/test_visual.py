@@ -488,27 +488,25 @@ def test_synthetic_gripper_jaw_midpoint_on_projected_ee_in_every_frame(synthetic
 def test_dataset_episode_preview_runs_the_visual_stage_on_the_artefacts(
     prefect_harness, data_settings, synthetic_upload, tmp_path
 ):
-    from flows.cli_visual import preview_dataset_episode
+    from flows.cli.visual import preview_dataset_episode
     from flows.preprocess import preprocess
-    from storage.registry import Registry
-    from storage.registry.models import Recording
+    from storage.registry import RecordingRow, Registry
 
-    registry = Registry.from_settings(data_settings)
-    registry.save_recording(
-        Recording(
-            id="synthetic-0",
-            task="serve_bread",
-            status="accepted",
-            kind="frames",
-            device="test",
-            frames=None,
-            duration_s=None,
-            error=None,
-            original_name=synthetic_upload.name,
-            raw_path=str(synthetic_upload),
+    with Registry.from_settings(data_settings) as registry:
+        registry.save_recording(
+            RecordingRow(
+                id="synthetic-0",
+                task="serve_bread",
+                status="accepted",
+                kind="frames",
+                device="test",
+                frames=None,
+                duration_s=None,
+                error=None,
+                original_name=synthetic_upload.name,
+                raw_path=str(synthetic_upload),
+            )
         )
-    )
-    registry.close()
     summary = preprocess(task="serve_bread")
     mp4, rrd = preview_dataset_episode(summary.dataset_id, 0, tmp_path)
     with av.open(str(mp4)) as container:

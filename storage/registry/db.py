@@ -13,10 +13,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from types import TracebackType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from alembic import command
-from alembic.config import Config
 from sqlalchemy import Connection, Engine, create_engine, event, select, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import IntegrityError, OperationalError
@@ -27,9 +25,15 @@ from storage.location import disk_faults
 from storage.registry.models import RecordingRow
 from storage.settings import Settings
 
+if TYPE_CHECKING:
+    from alembic.config import Config
+
 MIGRATIONS_DIR = Path(__file__).resolve().parents[1] / "migrations"
 SQLITE_BUSY_TIMEOUT_S = 60.0
 _MIGRATION_LOCK_KEY = 0x48756D45  # any constant shared by every process of this service
+# The newest migration (tests check it is alembic's head). A database already there opens with
+# one query and without importing alembic, which costs more than the rest of a list command.
+HEAD_REVISION = "0006_evaluation_settings"
 
 
 def normalise_url(url: str) -> str:
@@ -42,6 +46,8 @@ def normalise_url(url: str) -> str:
 
 def alembic_config(url: str | None = None) -> Config:
     """An alembic Config pointing at `storage/migrations`, no alembic.ini needed."""
+    from alembic.config import Config
+
     config = Config()
     config.set_main_option("script_location", str(MIGRATIONS_DIR))
     if url is not None:
@@ -141,6 +147,10 @@ class Registry:
             raise _connect_failure(self.shown_url, error) from error
 
     def upgrade(self, revision: str = "head") -> None:
+        if revision == "head" and self._at_head():
+            return
+        from alembic import command
+
         config = alembic_config()
         with self._connect() as connection, connection.begin():
             if connection.dialect.name == "postgresql":
@@ -149,6 +159,13 @@ class Registry:
                 )
             config.attributes["connection"] = connection
             command.upgrade(config, revision)
+
+    def _at_head(self) -> bool:
+        with self._connect() as connection:
+            if not connection.dialect.has_table(connection, "alembic_version"):
+                return False
+            version = connection.execute(text("SELECT version_num FROM alembic_version"))
+            return version.scalar() == HEAD_REVISION
 
     def revision(self) -> str | None:
         """The database's current migration revision id."""

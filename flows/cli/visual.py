@@ -3,7 +3,7 @@
 The dataset holds only the final policy image, so the preview re-runs the visual stage
 (tasks/visual.py) on the episode's decode and rows artefacts, which the dataset's stage keys
 name (`<recording_id>/<stage>`), and writes raw | mask | inpainted | rendered side by side as
-MP4 plus a Rerun `.rrd`. `flows/cli_synth.py`'s `preview` command dispatches here.
+MP4 plus a Rerun `.rrd`. `flows/cli/synth.py`'s `preview` command dispatches here.
 """
 
 from __future__ import annotations
@@ -23,12 +23,8 @@ def preview_dataset_episode(dataset_id: str, episode: int, out: Path | None) -> 
     from tasks.pipeline import load_decoded, load_objects, load_rows
     from tasks.visual import VisualParams, episode_visual_frames, write_episode_preview
 
-    settings = get_settings()
-    registry = Registry.from_settings(settings)
-    try:
+    with Registry.from_settings(get_settings()) as registry:
         dataset = open_registered_dataset(registry, dataset_id)
-    finally:
-        registry.close()
     metas = [m for m in dataset.episodes.to_pylist() if m["episode_index"] == episode]
     if not metas:
         raise NotFoundError(

@@ -7,15 +7,11 @@ import uuid
 
 import typer
 
-from flows.cli_app import command, print_rows
-from storage.datasets import registered_datasets
-from storage.registry import Registry
+from flows.cli.app import command, field, list_command, overrides_option
 from storage.settings import get_settings
 
-DATASET_COLUMNS = ("id", "task", "path", "episodes", "frames", "created_at")
 
-
-def _preprocess_with_progress(task: str | None, recording: str | None):
+def _preprocess_with_progress(task: str | None, recording: str | None, params):
     """Run the flow in a worker thread; a bar on stderr counts its finished stage tasks."""
     from concurrent.futures import ThreadPoolExecutor
 
@@ -24,14 +20,12 @@ def _preprocess_with_progress(task: str | None, recording: str | None):
     from rich.console import Console
     from rich.progress import Progress
 
-    from flows.preprocess import preprocess, select_recordings
-    from tasks.pipeline import STAGES
+    from flows.preprocess import preprocess
+    from storage.registry import Registry
+    from tasks.pipeline import STAGES, select_recordings
 
-    registry = Registry.from_settings(get_settings())
-    try:
+    with Registry.from_settings(get_settings()) as registry:
         _, recordings = select_recordings(registry, task, recording)  # bad input fails here
-    finally:
-        registry.close()
     run_name = f"preprocess-{uuid.uuid4().hex[:12]}"
     runs_of_this_flow = FlowRunFilter(name=FlowRunFilterName(any_=[run_name]))
     with (
@@ -40,7 +34,10 @@ def _preprocess_with_progress(task: str | None, recording: str | None):
         get_client(sync_client=True) as client,
     ):
         job = pool.submit(
-            preprocess.with_options(flow_run_name=run_name), task=task, recording_id=recording
+            preprocess.with_options(flow_run_name=run_name),
+            task=task,
+            recording_id=recording,
+            params=params,
         )
         bar = progress.add_task("preprocess", total=len(STAGES) * len(recordings) + 1)
         while not job.done():
@@ -56,13 +53,20 @@ def _preprocess_with_progress(task: str | None, recording: str | None):
 def preprocess_command(
     task: str | None = typer.Option(None, "--task", help="every accepted recording of a task"),
     recording: str | None = typer.Option(None, "--recording", help="one recording id"),
+    overrides: list[str] = overrides_option(),
 ) -> None:
-    """Build the dataset of a task's recordings (cached stages: a rerun redoes only changes)."""
-    from flows.prefect_local import local_prefect
+    """Build the dataset of a task's recordings (cached stages: a rerun redoes only changes).
 
-    settings = get_settings()
-    with local_prefect(settings):
-        summary = _preprocess_with_progress(task, recording)
+    `--set` changes a stage parameter (e.g. retarget.closed_below=0.6): that stage and those
+    after it rerun, nothing before.
+    """
+    from flows.service.local_server import use_server
+    from schemas.overrides import apply_overrides
+    from tasks.pipeline import PreprocessParams
+
+    params = apply_overrides(PreprocessParams(), overrides)  # a bad key fails here, in one line
+    with use_server():
+        summary = _preprocess_with_progress(task, recording, params)
     for recording_id, reason in summary.failures.items():
         typer.echo(f"error: recording {recording_id}: {reason}", err=True)
     if summary.dataset_id is None:
@@ -75,12 +79,29 @@ def preprocess_command(
     )
 
 
-@command("datasets")
-def datasets_command(
-    as_json: bool = typer.Option(False, "--json", help="print a JSON list and nothing else"),
-) -> None:
-    """List built datasets."""
-    registry = Registry.from_settings(get_settings())
-    rows = [dataset.as_row() for dataset in registered_datasets(registry)]
-    registry.close()
-    print_rows(rows, as_json, DATASET_COLUMNS)
+def _datasets() -> list[dict]:
+    from storage.datasets import registered_datasets
+    from storage.registry import Registry
+
+    with Registry.from_settings(get_settings()) as registry:
+        return [dataset.as_row() for dataset in registered_datasets(registry)]
+
+
+def _dataset(dataset_id: str) -> dict:
+    from schemas.errors import NotFoundError
+
+    row = next((d for d in _datasets() if d["id"] == dataset_id), None)
+    if row is None:
+        raise NotFoundError(
+            f"dataset {dataset_id!r}: not in the registry (see `humanego datasets`)"
+        )
+    return row
+
+
+list_command(
+    "datasets",
+    "List built datasets.",
+    _datasets,
+    [(c, field(c)) for c in ("id", "task", "episodes", "frames", "created_at", "path")],
+    _dataset,
+)

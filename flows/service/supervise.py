@@ -24,7 +24,7 @@ from types import FrameType
 import httpx
 import psutil
 
-from flows.service_settings import ServiceSettings
+from flows.service.settings import ServiceSettings, prefect_credentials
 from schemas.errors import HumanEgoError
 from storage.location import absolute
 
@@ -48,6 +48,8 @@ def prefect_env(settings: ServiceSettings) -> dict[str, str]:
         HUMANEGO_DATA_DIR=absolute(settings.data_dir),
         HUMANEGO_LOCAL_DIR=str(settings.local_root.resolve()),
     )
+    if auth := settings.auth_string():  # the server checks it; its clients send it
+        env.update(PREFECT_SERVER_API_AUTH_STRING=auth, PREFECT_API_AUTH_STRING=auth)
     return env
 
 
@@ -93,7 +95,12 @@ def _signal(process: psutil.Process, sig: int) -> None:
         process.send_signal(sig)
 
 
-def wait_healthy(url: str, server: Child, timeout_s: float = SERVER_START_TIMEOUT_S) -> None:
+def wait_healthy(
+    url: str,
+    server: Child,
+    timeout_s: float = SERVER_START_TIMEOUT_S,
+    headers: dict[str, str] | None = None,
+) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if not server.alive():
@@ -101,7 +108,7 @@ def wait_healthy(url: str, server: Child, timeout_s: float = SERVER_START_TIMEOU
                 f"prefect server exited with {server.process.returncode} (see its log)"
             )
         try:
-            if httpx.get(f"{url}/health", timeout=5).status_code == 200:
+            if httpx.get(f"{url}/health", timeout=5, headers=headers).status_code == 200:
                 return
         except httpx.HTTPError:
             pass
@@ -109,14 +116,17 @@ def wait_healthy(url: str, server: Child, timeout_s: float = SERVER_START_TIMEOU
     raise HumanEgoError(f"prefect server at {url}: not healthy after {timeout_s:.0f} s")
 
 
-def wait_deployment(url: str, name: str, serving: Child, timeout_s: float) -> None:
+def wait_deployment(
+    url: str, name: str, serving: Child, timeout_s: float, headers: dict[str, str]
+) -> None:
     """Until the serving process has registered deployment `name` (`flow/deployment`)."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if not serving.alive():
             raise HumanEgoError(f"serving process exited with {serving.process.returncode}")
         try:
-            if httpx.get(f"{url}/deployments/name/{name}", timeout=5).status_code == 200:
+            response = httpx.get(f"{url}/deployments/name/{name}", timeout=5, headers=headers)
+            if response.status_code == 200:
                 return
         except httpx.HTTPError:
             pass
@@ -154,16 +164,16 @@ def watch_inbox(settings: ServiceSettings, stop: threading.Event) -> None:
     `stop` (the API is the current Prefect settings' PREFECT_API_URL)."""
     from prefect.deployments import run_deployment
 
-    from flows.service_flows import INGEST, PREPROCESS
-    from flows.watcher import InboxWatcher, unbuilt_tasks
+    from flows.deployments import INGEST, PREPROCESS
+    from flows.service.watcher import InboxWatcher, unbuilt_tasks
     from storage.registry import Registry
     from tasks.ingest import STAGING, Upload
 
-    registry = Registry.from_settings(settings)
-    for task in unbuilt_tasks(registry):
+    with Registry.from_settings(settings) as registry:
+        unbuilt = unbuilt_tasks(registry)
+    for task in unbuilt:
         log.info("recordings of %s are in no dataset yet: preprocessing", task)
         run_deployment(PREPROCESS, parameters={"task": task}, timeout=0)
-    registry.close()
 
     def start_ingest(uploads: list[Upload]) -> None:
         names = ", ".join(f"{u.task}/{u.name}" for u in uploads)
@@ -183,22 +193,46 @@ def watch_inbox(settings: ServiceSettings, stop: threading.Event) -> None:
 def run_watcher(settings: ServiceSettings) -> None:
     """The watcher alone, against an existing server (`humanego watch`; docker/compose.yaml)."""
     stop = threading.Event()
-    with stop_on_signals(stop):
+    with stop_on_signals(stop), prefect_credentials(settings):
         watch_inbox(settings, stop)
+
+
+def check_exposure(settings: ServiceSettings) -> None:
+    """A server reachable from other machines must ask for credentials (DESIGN.md 7)."""
+    if not settings.loopback and settings.auth_string() is None:
+        raise HumanEgoError(
+            f"serve --host {settings.host}: not a loopback address, and no credentials: set "
+            "HUMANEGO_SERVER_AUTH_FILE (a file holding user:password) or HUMANEGO_SERVER_AUTH"
+        )
 
 
 def run_service(settings: ServiceSettings) -> None:
     """Start server, deployments and watcher; return once stopped by a signal."""
     from prefect.settings import PREFECT_API_URL, temporary_settings
 
-    from flows.service_flows import INGEST, NIGHTLY, PREPROCESS
+    from flows.deployments import INGEST, NIGHTLY, PREPROCESS
+    from flows.service.local_server import (
+        ServerInfo,
+        auth_headers,
+        remove_server,
+        stop_server,
+        write_server,
+    )
 
+    check_exposure(settings)
+    if (stopped := stop_server(settings)) is not None:
+        log.info("stopped the local server at %s: this service's replaces it", stopped.url)
     stop = threading.Event()
     env = prefect_env(settings)
+    headers = auth_headers(settings)
     logs = settings.path("prefect")
     children: list[Child] = []
     failures: list[str] = []
-    with stop_on_signals(stop), temporary_settings({PREFECT_API_URL: settings.api_url}):
+    with (
+        stop_on_signals(stop),
+        temporary_settings({PREFECT_API_URL: settings.api_url}),
+        prefect_credentials(settings),
+    ):
         try:
             server_args = ["server", "start", "--host", settings.host, "--port", str(settings.port)]
             server = Child(
@@ -211,11 +245,13 @@ def run_service(settings: ServiceSettings) -> None:
             log.info(
                 "prefect server starting on %s (log: %s)", settings.api_url, logs / "server.log"
             )
-            wait_healthy(settings.api_url, server)
+            wait_healthy(settings.api_url, server, headers=headers)
+            # Flow-running commands on this machine use this server while it runs.
+            write_server(settings, ServerInfo(url=settings.api_url, pid=os.getpid(), kind="serve"))
             serving = Child("deployments", [sys.executable, "-c", SERVE_DEPLOYMENTS], env, None)
             children.append(serving)
             for name in (INGEST, PREPROCESS, NIGHTLY):
-                wait_deployment(settings.api_url, name, serving, SERVER_START_TIMEOUT_S)
+                wait_deployment(settings.api_url, name, serving, SERVER_START_TIMEOUT_S, headers)
             log.info("serving; dashboard at http://%s:%d", settings.host, settings.port)
             monitor = threading.Thread(
                 target=watch_children, args=(children, stop, failures), daemon=True
@@ -224,6 +260,7 @@ def run_service(settings: ServiceSettings) -> None:
             watch_inbox(settings, stop)  # in the main thread: Prefect's settings are context-local
         finally:
             stop.set()
+            remove_server(settings, os.getpid())
             for child in reversed(children):
                 child.stop()
             log.info("stopped")

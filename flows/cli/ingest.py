@@ -6,12 +6,9 @@ from pathlib import Path
 
 import typer
 
-from flows.cli_app import command, print_rows
-from schemas.errors import HumanEgoError
-from storage.registry import Registry
+from flows.cli.app import command, field, list_command
+from schemas.errors import HumanEgoError, NotFoundError
 from storage.settings import get_settings
-
-RECORDING_COLUMNS = ("id", "task", "status", "frames", "duration_s", "error")
 
 
 @command("ingest")
@@ -20,12 +17,11 @@ def ingest_command(
 ) -> None:
     """Validate, store and register every complete upload in the inbox."""
     from flows.ingest import ingest
-    from flows.prefect_local import local_prefect
+    from flows.service.local_server import use_server
 
     if inbox is not None and not inbox.is_dir():
         raise HumanEgoError(f"--inbox {inbox}: an existing folder of <task>/ upload folders")
-    settings = get_settings()
-    with local_prefect(settings):
+    with use_server():
         summary = ingest(str(inbox) if inbox is not None else None)
     for result in summary.results:
         if result.outcome == "rejected":
@@ -38,12 +34,27 @@ def ingest_command(
         raise typer.Exit(1)
 
 
-@command("recordings")
-def recordings_command(
-    as_json: bool = typer.Option(False, "--json", help="print a JSON list and nothing else"),
-) -> None:
-    """List registered recordings: accepted ones and rejections with their reason."""
-    registry = Registry.from_settings(get_settings())
-    rows = [recording.as_row() for recording in registry.recordings()]
-    registry.close()
-    print_rows(rows, as_json, RECORDING_COLUMNS)
+def _recordings() -> list[dict]:
+    from storage.registry import Registry
+
+    with Registry.from_settings(get_settings()) as registry:
+        return [recording.as_row() for recording in registry.recordings()]
+
+
+def _recording(recording_id: str) -> dict:
+    from storage.registry import Registry
+
+    with Registry.from_settings(get_settings()) as registry:
+        row = registry.recording(recording_id)
+    if row is None:
+        raise NotFoundError(f"recording {recording_id!r}: not in the registry")
+    return row.as_row()
+
+
+list_command(
+    "recordings",
+    "List registered recordings: accepted ones, and rejections with their reason.",
+    _recordings,
+    [(c, field(c)) for c in ("id", "task", "status", "frames", "duration_s", "error")],
+    _recording,
+)

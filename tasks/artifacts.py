@@ -1,8 +1,7 @@
-"""What each served flow shows in the Prefect UI (prefect.artifacts), built from its result.
+"""What each flow shows in the Prefect UI: artifact keys, tables and markdown from its result.
 
-Pure row builders plus one publish call each, so that the flows of other areas stay as they
-are: the service's deployment flows call them after the flow they wrap (flows/deployments.py).
-Keys are per task, so the UI keeps a history of each one.
+Pure builders (no Prefect here): each flow's last task publishes what they return
+(flows/<verb>.py). Keys are per robot task or run, so the UI keeps a history of each one.
 """
 
 from __future__ import annotations
@@ -10,15 +9,13 @@ from __future__ import annotations
 import base64
 import math
 import re
+from typing import TYPE_CHECKING
 
-from prefect.artifacts import create_markdown_artifact, create_table_artifact
-
-from flows.preprocess import PreprocessSummary
-from storage.best_runs import best_runs
-from storage.evaluations import evaluations
-from storage.registry import Registry
 from storage.registry.models import BestRun, Evaluation, TrainingRun
-from tasks.ingest import IngestSummary
+
+if TYPE_CHECKING:  # the builders read these; importing them would import every stage
+    from tasks.ingest import IngestSummary
+    from tasks.pipeline import PreprocessSummary
 
 
 def artifact_key(*parts: str) -> str:
@@ -39,17 +36,6 @@ def ingest_rows(summary: IngestSummary) -> list[dict[str, str]]:
     ]
 
 
-def publish_ingest(summary: IngestSummary) -> None:
-    create_table_artifact(
-        key="ingest-uploads",
-        table=ingest_rows(summary),
-        description=(
-            f"accepted {summary.accepted}, rejected {summary.rejected}, "
-            f"duplicates {summary.duplicates}, skipped or not complete {summary.skipped}"
-        ),
-    )
-
-
 def dataset_markdown(summary: PreprocessSummary) -> str:
     lines = [f"# Dataset of `{summary.task}`", ""]
     if summary.dataset_id is None:
@@ -65,14 +51,6 @@ def dataset_markdown(summary: PreprocessSummary) -> str:
         lines += ["", "## Left out", "", "| recording | reason |", "|---|---|"]
         lines += [f"| `{rid}` | {reason} |" for rid, reason in summary.failures.items()]
     return "\n".join(lines)
-
-
-def publish_dataset(summary: PreprocessSummary) -> None:
-    create_markdown_artifact(
-        key=artifact_key("dataset", summary.task),
-        markdown=dataset_markdown(summary),
-        description=f"{summary.episodes} episodes from {len(summary.recordings)} recordings",
-    )
 
 
 def curve_svg(rows: list[dict], width: int = 480, height: int = 200) -> str:
@@ -137,14 +115,6 @@ def _cell(value: object) -> str:
     return f"{value:.4g}" if isinstance(value, float) else str(value if value is not None else "")
 
 
-def publish_training(run: TrainingRun) -> None:
-    create_markdown_artifact(
-        key=artifact_key("training", run.id),
-        markdown=training_markdown(run),
-        description=f"training curves of {run.id}",
-    )
-
-
 def evaluation_rows(evaluations: list[Evaluation]) -> list[dict[str, object]]:
     return [
         {
@@ -159,14 +129,6 @@ def evaluation_rows(evaluations: list[Evaluation]) -> list[dict[str, object]]:
         }
         for e in evaluations
     ]
-
-
-def publish_evaluations(evaluations: list[Evaluation]) -> None:
-    create_table_artifact(
-        key=artifact_key("evaluation", evaluations[0].task),
-        table=evaluation_rows(evaluations),
-        description=f"simulated evaluation of {evaluations[0].run_id}, per condition",
-    )
 
 
 def leaderboard_rows(
@@ -187,11 +149,3 @@ def leaderboard_rows(
         for (task, run_id), rates in table.items()
     ]
     return sorted(rows, key=lambda r: (r["task"], -float(r["mean_success"])))
-
-
-def publish_leaderboard(registry: Registry) -> None:
-    create_table_artifact(
-        key="leaderboard",
-        table=leaderboard_rows(evaluations(registry), best_runs(registry)),
-        description="every evaluated run of the registry, by mean success over conditions",
-    )

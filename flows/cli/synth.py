@@ -6,25 +6,29 @@ from pathlib import Path
 
 import typer
 
-from flows.cli_app import command
+from flows.cli.app import command, overrides_option
 from schemas.errors import HumanEgoError
+from schemas.task_specs import DEFAULT_TASK
 
 
 @command("synth")
 def synth_command(
-    task: str = typer.Option("serve_bread", "--task", help="task name (an inbox subfolder)"),
+    task: str = typer.Option(DEFAULT_TASK, "--task", help="task name (an inbox subfolder)"),
     episodes: int = typer.Option(1, "--episodes", min=1, help="number of uploads to write"),
     seed: int = typer.Option(0, "--seed", help="same seed, identical files"),
     out: Path = typer.Option(..., "--out", help="inbox root: uploads go to <out>/<task>/"),
     clean: bool = typer.Option(False, "--clean", help="no MPS noise, drops or drift"),
     workers: int = typer.Option(2, "--workers", min=1, help="parallel processes"),
+    overrides: list[str] = overrides_option(),
 ) -> None:
-    """Write synthetic Aria-format demonstrations (frames recordings with ground truth)."""
+    """Write synthetic Aria-format demonstrations (frames recordings with ground truth);
+    `--set` changes any rendering, timing, noise or script parameter (SynthParams)."""
     from rich.progress import Progress
 
+    from schemas.overrides import apply_overrides
     from sim_eval.synth import SynthParams, generate_uploads
 
-    params = SynthParams()
+    params = apply_overrides(SynthParams(), overrides)
     with Progress() as progress:
         bar = progress.add_task(f"{task}: episodes", total=episodes)
         paths = generate_uploads(
@@ -53,7 +57,7 @@ def preview_command(
     if (path is None) == (dataset is None):
         raise HumanEgoError("preview: give exactly one of PATH or --dataset ID")
     if dataset is not None:
-        from flows.cli_visual import preview_dataset_episode
+        from flows.cli.visual import preview_dataset_episode
 
         for written in preview_dataset_episode(dataset, episode, out):
             typer.echo(str(written))

@@ -12,10 +12,10 @@ from pathlib import Path
 
 import typer
 
-from flows.cli_app import command
+from flows.cli.app import command
 from schemas.errors import HumanEgoError
 
-BENCHMARKS_DIR = Path(__file__).resolve().parents[1] / "benchmarks"
+BENCHMARKS_DIR = Path(__file__).resolve().parents[2] / "benchmarks"
 
 
 def available_benchmarks() -> list[str]:
