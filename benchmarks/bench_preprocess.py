@@ -27,28 +27,6 @@ def _timed(fn, *args):
     return result, time.perf_counter() - start
 
 
-def _register(settings, path: Path, task: str) -> str:
-    from storage.registry import RecordingRow, Registry
-
-    recording_id = hashlib.sha256(str(path).encode()).hexdigest()
-    with Registry.from_settings(settings) as registry:
-        registry.save_recording(
-            RecordingRow(
-                id=recording_id,
-                task=task,
-                status="accepted",
-                kind="frames",
-                device="bench",
-                frames=None,
-                duration_s=None,
-                error=None,
-                original_name=path.name,
-                raw_path=str(path),
-            )
-        )
-    return recording_id
-
-
 def main(argv: list[str] | None = None) -> None:
     from prefect import flow
 
@@ -59,6 +37,7 @@ def main(argv: list[str] | None = None) -> None:
     from tasks import pipeline
     from tasks.pipeline import PreprocessParams
     from tasks.recordings import open_recording
+    from tests.fixtures.registry import register_frames_recording
 
     argv = sys.argv[1:] if argv is None else argv
     work = Path(tempfile.mkdtemp(prefix="bench_preprocess_"))
@@ -120,7 +99,7 @@ def main(argv: list[str] | None = None) -> None:
 
     os.environ["HUMANEGO_DATA_DIR"] = str(work / "flow")
     settings = get_settings()
-    _register(settings, path, "serve_bread")
+    register_frames_recording(settings, path)
     with use_server():  # a local server, started before the timings
         flow(name="warm-up")(lambda: None)()
         _, cold_s = _timed(preprocess, "serve_bread", None, None)

@@ -14,8 +14,8 @@ from pydantic import BaseModel
 from flows.evaluate import evaluate, publish_leaderboard
 from flows.preprocess import preprocess
 from flows.train import train
+from schemas.constants import DEFAULT_TASK
 from schemas.errors import HumanEgoError
-from schemas.task_specs import DEFAULT_TASK
 from sim_eval.evaluate import EvalParams
 from storage.best_runs import best_runs, mark_if_best
 from storage.evaluations import evaluation, evaluations

@@ -61,3 +61,6 @@ TRACE_ANCHOR = 2  # the anchor object's keypoint, after the grippers (LEFT, RIGH
 POLICY_IMAGE_HEIGHT = 240
 POLICY_IMAGE_WIDTH = 320
 POLICY_FPS = 30
+
+# --- Tasks -------------------------------------------------------------------------------------
+DEFAULT_TASK = "serve_bread"  # what commands and flows run when no task is named (task_specs)

@@ -6,6 +6,7 @@ from typing import Literal
 
 from pydantic import BaseModel, Field
 
+from schemas.constants import DEFAULT_TASK
 from schemas.errors import UnknownTaskError
 
 
@@ -70,7 +71,7 @@ SERVE_BREAD = TaskSpec(
 )
 
 TASK_SPECS: dict[str, TaskSpec] = {spec.name: spec for spec in (SERVE_BREAD,)}
-DEFAULT_TASK = SERVE_BREAD.name  # what commands and flows run when no task is named
+assert DEFAULT_TASK in TASK_SPECS
 
 
 def get_task_spec(name: str) -> TaskSpec:

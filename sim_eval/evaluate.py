@@ -27,9 +27,9 @@ from typing import Literal, Protocol
 import numpy as np
 from pydantic import BaseModel, Field
 
+from schemas.constants import DEFAULT_TASK
 from schemas.errors import HumanEgoError
 from schemas.geometry import rot6d_from_matrix
-from schemas.task_specs import DEFAULT_TASK
 from sim_eval.controller import Chunk, ChunkController, ControllerParams
 from sim_eval.env import EnvParams, RobotCommand, RobotEnv, RobotObservation
 from sim_eval.frontend import (

@@ -17,8 +17,24 @@ from storage.artefacts import PREFECT_RECORD, StageSpec
 from storage.datasets import dataset_id
 
 
+class _RecordKeyPolicy(CachePolicy):
+    """A policy whose key is a path of the Prefect record file, computed from the task's inputs."""
+
+    def record(self, inputs: dict[str, Any]) -> str:
+        raise NotImplementedError
+
+    def compute_key(
+        self,
+        task_ctx: TaskRunContext,
+        inputs: dict[str, Any],
+        flow_parameters: dict[str, Any],
+        **kwargs: Any,
+    ) -> str:
+        return self.record(inputs)
+
+
 @dataclass
-class ArtefactCachePolicy(CachePolicy):
+class ArtefactCachePolicy(_RecordKeyPolicy):
     """Prefect cache key = the artefact key (never RUN_ID or the flow run), so hits span runs.
 
     The task must take `params` (the stage's pydantic parameters) and one `str` argument per
@@ -27,31 +43,19 @@ class ArtefactCachePolicy(CachePolicy):
 
     stage: StageSpec = field(default_factory=lambda: StageSpec("", "", ()))
 
-    def compute_key(
-        self,
-        task_ctx: TaskRunContext,
-        inputs: dict[str, Any],
-        flow_parameters: dict[str, Any],
-        **kwargs: Any,
-    ) -> str:
+    def record(self, inputs: dict[str, Any]) -> str:
         key = self.stage.key(inputs["params"], **{name: inputs[name] for name in self.stage.inputs})
         return f"{self.stage.name}/{key}/{PREFECT_RECORD}"
 
 
 @dataclass
-class DatasetCachePolicy(CachePolicy):
+class DatasetCachePolicy(_RecordKeyPolicy):
     """Prefect cache key of the dataset build: its content-addressed id.
 
     The task takes `task_name`, `recording_keys` (recording id -> last stage key) and `params`;
     its result storage is the datasets folder, so the record lives inside the dataset it names.
     """
 
-    def compute_key(
-        self,
-        task_ctx: TaskRunContext,
-        inputs: dict[str, Any],
-        flow_parameters: dict[str, Any],
-        **kwargs: Any,
-    ) -> str:
+    def record(self, inputs: dict[str, Any]) -> str:
         ds_id = dataset_id(inputs["task_name"], inputs["recording_keys"], inputs["params"])
         return f"{ds_id}/{PREFECT_RECORD}"

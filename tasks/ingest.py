@@ -40,7 +40,6 @@ from storage.raw_store import (
 from storage.registry import RecordingRow, Registry
 from storage.registry.models import utc_now
 from storage.settings import Settings
-from tasks.recordings.validate import validate_recording
 
 UploadKind = Literal["aria", "frames", "unknown"]
 Outcome = Literal["accepted", "rejected", "duplicate", "skipped"]
@@ -281,6 +280,10 @@ def ingest_upload(upload: Upload, settings: Settings, registry: Registry) -> Ing
                     "path": str(upload.folder / next(iter(upload.entry_names.values()))),
                 }
             )
+        # The readers (projectaria_tools, PyAV, SciPy) load only when there is an upload to
+        # validate: an ingest of an empty inbox then starts in a fraction of the time.
+        from tasks.recordings.validate import validate_recording
+
         try:
             check_entries(entries)  # before any move: links resolve where they arrived
             _gather(entries, staging)

@@ -14,7 +14,6 @@ from tasks.policy.data import (
     EpochBatches,
     crop_image,
     crop_points,
-    load_policy_data,
     make_batch,
     make_loader,
     random_crop_box,
@@ -30,8 +29,8 @@ NO_TARGET_OR_STATE_NOISE = {
 
 
 @pytest.fixture(scope="module")
-def data(small_dataset):
-    return load_policy_data(small_dataset)
+def data(policy_data):
+    return policy_data
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@ from schemas.constants import TOKEN_DIM
 from schemas.errors import HumanEgoError
 from tasks.policy.checkpoint import CHECKPOINT, save_checkpoint
 from tasks.policy.config import AugmentConfig, resolve_config
-from tasks.policy.data import decode_jpeg, load_policy_data, make_batch
+from tasks.policy.data import decode_jpeg, make_batch
 from tasks.policy.features import FEATURES, INPUT_FEATURES, Norm, batch_keys
 from tasks.policy.flow_matching import training_loss
 from tasks.policy.inference import Observation, Policy
@@ -25,18 +25,15 @@ TINY = ["model.layers=1", "model.width=32", "model.heads=2", "model.encoder_laye
 
 
 @pytest.fixture(scope="module")
-def data(small_dataset):
-    return load_policy_data(small_dataset)
+def norm(policy_data):
+    return Normalizer.for_data(policy_data, relative=False)
 
 
-@pytest.fixture(scope="module")
-def norm(data):
-    return Normalizer.for_data(data, relative=False)
-
-
-def _observation(data, row: int, anchor_seen: bool = True) -> Observation:
-    uv = data.keypoints_2d[row, 2] if anchor_seen else None
-    return Observation(decode_jpeg(data, row), data.ict[row], data.ict_mask[row], uv)
+def _observation(policy_data, row: int, anchor_seen: bool = True) -> Observation:
+    uv = policy_data.keypoints_2d[row, 2] if anchor_seen else None
+    return Observation(
+        decode_jpeg(policy_data, row), policy_data.ict[row], policy_data.ict_mask[row], uv
+    )
 
 
 def _assert_declared(batch, features, size: int) -> None:
@@ -48,24 +45,24 @@ def _assert_declared(batch, features, size: int) -> None:
 
 
 @pytest.mark.parametrize("augmented", [False, True])
-def test_training_batch_holds_exactly_the_declared_features(data, norm, augmented):
+def test_training_batch_holds_exactly_the_declared_features(policy_data, norm, augmented):
     rng = np.random.default_rng(0) if augmented else None
-    batch = make_batch(data, norm, data.frames("train")[:6], rng, AugmentConfig())
+    batch = make_batch(policy_data, norm, policy_data.frames("train")[:6], rng, AugmentConfig())
     _assert_declared(batch, FEATURES, 6)
 
 
-def test_policy_inputs_are_the_declared_input_features(data, norm):
+def test_policy_inputs_are_the_declared_input_features(policy_data, norm):
     cfg = resolve_config("cpu-small", TINY)
     policy = Policy(PolicyModel(cfg.model), cfg, norm, torch.device("cpu"))
     fields = {f"observation.{f.name}" for f in dataclasses.fields(Observation)}
     assert fields <= batch_keys(INPUT_FEATURES).keys()
     for seen in (True, False):
-        inputs = policy.inputs(_observation(data, 10, seen))
+        inputs = policy.inputs(_observation(policy_data, 10, seen))
         _assert_declared({k: v.numpy() for k, v in inputs.items()}, INPUT_FEATURES, 1)
         assert bool(inputs["observation.anchor_uv_mask"]) is seen
     # Training and inference hand the network the same values for the same frame.
-    batch = make_batch(data, norm, np.array([10]), None, AugmentConfig())
-    inputs = policy.inputs(_observation(data, 10))
+    batch = make_batch(policy_data, norm, np.array([10]), None, AugmentConfig())
+    inputs = policy.inputs(_observation(policy_data, 10))
     for key in inputs:
         np.testing.assert_array_equal(inputs[key].numpy(), batch[key], err_msg=key)
     # The network and the losses read nothing but declared features.
@@ -73,7 +70,7 @@ def test_policy_inputs_are_the_declared_input_features(data, norm):
     training_loss(policy.model, torch_batch, cfg.loss)
 
 
-def test_only_features_declared_mean_std_are_standardised(data, norm):
+def test_only_features_declared_mean_std_are_standardised(policy_data, norm):
     """A normaliser of zero mean and unit spread changes exactly the MEAN_STD features."""
     unit = Normalizer(
         hand_pos_mean=np.zeros((2, 3), np.float32),
@@ -82,15 +79,15 @@ def test_only_features_declared_mean_std_are_standardised(data, norm):
         anchor_pos_std=np.ones(3, np.float32),
         relative=False,
     )
-    frames = data.frames("train")[::11]
-    fitted = make_batch(data, norm, frames, None, AugmentConfig())
-    raw = make_batch(data, unit, frames, None, AugmentConfig())
+    frames = policy_data.frames("train")[::11]
+    fitted = make_batch(policy_data, norm, frames, None, AugmentConfig())
+    raw = make_batch(policy_data, unit, frames, None, AugmentConfig())
     changed = {k for k in FEATURES if not np.array_equal(fitted[k], raw[k])}
     assert changed == {k for k, f in FEATURES.items() if f.norm is Norm.MEAN_STD}
 
 
 @pytest.fixture(scope="module")
-def checkpoint(data, norm, tmp_path_factory):
+def checkpoint(policy_data, norm, tmp_path_factory):
     """An untrained tiny policy saved as a checkpoint."""
     cfg = resolve_config("cpu-small", TINY)
     model = PolicyModel(cfg.model)
@@ -99,8 +96,8 @@ def checkpoint(data, norm, tmp_path_factory):
     return save_checkpoint(tmp_path_factory.mktemp("run"), model, model, optimizer, state)
 
 
-def test_checkpoint_of_the_declared_features_loads_and_plans(checkpoint, data):
-    chunk = Policy.load(checkpoint).plan(_observation(data, 10))
+def test_checkpoint_of_the_declared_features_loads_and_plans(checkpoint, policy_data):
+    chunk = Policy.load(checkpoint).plan(_observation(policy_data, 10))
     assert chunk.positions.shape == (50, 2, 3)
 
 

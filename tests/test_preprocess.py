@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 from pathlib import Path
@@ -18,12 +17,12 @@ from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
 from flows.cli import app
-from flows.preprocess import PreprocessParams, preprocess
+from flows.preprocess import preprocess
 from schemas.errors import HumanEgoError, NotFoundError
 from schemas.geometry import invert_T, make_T
 from schemas.task_specs import SERVE_BREAD
 from storage.datasets import open_dataset, register_dataset, registered_datasets
-from storage.registry import RecordingRow, Registry
+from storage.registry import Registry
 from tasks import pipeline
 from tasks.dataset import (
     RowParams,
@@ -42,9 +41,11 @@ from tasks.decode import (
     policy_calibration,
     write_decoded,
 )
+from tasks.pipeline import PreprocessParams
 from tasks.recordings import open_recording
 from tasks.retarget import RetargetParams, RetargetResult
 from tests.fixtures.recordings import DEVICE_CALIBRATION, RECORDING_VRS_TIMESTAMPS_NS
+from tests.fixtures.registry import register_frames_recording
 from tests.fixtures.synthetic import FAST_PARAMS, SYNTHETIC_SEED
 
 
@@ -231,26 +232,6 @@ def test_split_by_recording_is_deterministic_and_has_a_validation_recording():
 # --- the flow -----------------------------------------------------------------------------------
 
 
-def _register(settings, upload, task: str = "serve_bread") -> str:
-    recording_id = hashlib.sha256(str(upload).encode()).hexdigest()
-    with Registry.from_settings(settings) as registry:
-        registry.save_recording(
-            RecordingRow(
-                id=recording_id,
-                task=task,
-                status="accepted",
-                kind="frames",
-                device="test",
-                frames=None,
-                duration_s=None,
-                error=None,
-                original_name=upload.name,
-                raw_path=str(upload),
-            )
-        )
-    return recording_id
-
-
 def _task_states(flow_state, expected_runs: int) -> dict[str, list[str]]:
     """Stage name -> the state names of its task runs in one flow run.
 
@@ -276,7 +257,7 @@ def _task_states(flow_state, expected_runs: int) -> dict[str, list[str]]:
 def test_flow_reports_a_recording_without_manipulation_and_builds_nothing(
     prefect_harness, data_settings, frames_upload
 ):
-    recording_id = _register(data_settings, frames_upload)
+    recording_id = register_frames_recording(data_settings, frames_upload)
     summary = preprocess(task="serve_bread")
     assert summary.dataset_id is None
     assert summary.failures == {
@@ -297,7 +278,7 @@ def test_flow_needs_exactly_one_of_task_and_recording(prefect_harness, data_sett
 def test_a_killed_run_resumes_from_the_finished_artefacts(
     prefect_harness, data_settings, frames_upload, monkeypatch
 ):
-    recording_id = _register(data_settings, frames_upload)
+    recording_id = register_frames_recording(data_settings, frames_upload)
     # A run killed after decode: its artefact is complete, no Prefect record was written.
     pipeline.decode_task.fn(recording_id, str(frames_upload), DecodeParams())
 
@@ -323,8 +304,8 @@ def test_flow_second_run_is_all_cache_hits_and_a_retarget_change_reruns_only_lat
     prefect_harness, data_settings, minute_long_upload, frames_upload
 ):
     assert open_recording(minute_long_upload).metadata.duration_s > 55
-    good = _register(data_settings, minute_long_upload)
-    bad = _register(data_settings, frames_upload)
+    good = register_frames_recording(data_settings, minute_long_upload)
+    bad = register_frames_recording(data_settings, frames_upload)
 
     start = time.perf_counter()
     first = preprocess(task="serve_bread", return_state=True)
@@ -368,7 +349,7 @@ def test_flow_second_run_is_all_cache_hits_and_a_retarget_change_reruns_only_lat
 def test_cli_preprocess_prints_each_left_out_recording_on_one_line(
     prefect_harness, data_settings, frames_upload
 ):
-    recording_id = _register(data_settings, frames_upload)
+    recording_id = register_frames_recording(data_settings, frames_upload)
     result = CliRunner().invoke(app, ["preprocess", "--task", "serve_bread"])
     assert result.exit_code == 1
     lines = result.stderr.strip().splitlines()

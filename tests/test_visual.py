@@ -500,9 +500,6 @@ def test_dataset_episode_preview_runs_the_visual_stage_on_the_artefacts(
                 status="accepted",
                 kind="frames",
                 device="test",
-                frames=None,
-                duration_s=None,
-                error=None,
                 original_name=synthetic_upload.name,
                 raw_path=str(synthetic_upload),
             )

@@ -5,7 +5,19 @@ evals, probe; ingest, recordings; preprocess, datasets; serve, watch, server; sy
 train, runs.
 """
 
-from flows.cli import (  # noqa: F401
+import atexit
+import gc
+import sys
+
+# jsonschema, which Prefect imports, compiles rfc3987_syntax's Lark grammar for its "iri" format
+# checker at import: about half of Prefect's import time here (2.6 of 5.1 s). No schema of ours
+# uses that format, so the command line goes without the checker (jsonschema skips a missing one).
+sys.modules.setdefault("rfc3987_syntax", None)  # type: ignore[arg-type]
+# The interpreter's last garbage collection walks every object the libraries left: a sixth of a
+# list command's time. What is alive at exit is freed with the process anyway.
+atexit.register(gc.freeze)
+
+from flows.cli import (  # noqa: E402, F401
     bench,
     evaluate,
     ingest,
@@ -14,6 +26,6 @@ from flows.cli import (  # noqa: F401
     synth,
     train,
 )
-from flows.cli.app import app
+from flows.cli.app import app  # noqa: E402
 
 __all__ = ["app"]

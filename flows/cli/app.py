@@ -13,12 +13,16 @@ import functools
 import json
 import logging
 import sys
-from collections.abc import Callable, Sequence
-from typing import Any, TypeVar
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import typer
 
 from schemas.errors import HumanEgoError
+
+if TYPE_CHECKING:
+    from storage.registry import Registry
 
 app = typer.Typer(
     name="humanego",
@@ -66,11 +70,12 @@ def command(name: str | None = None, **settings: Any) -> Callable[[F], F]:
 def list_command(
     name: str,
     help: str,
-    rows: Callable[[], list[dict[str, Any]]],
+    rows: Callable[[Registry], list[dict[str, Any]]],
     columns: Sequence[Column],
-    show: Callable[[str], dict[str, Any]],
+    show: Callable[[Registry, str], dict[str, Any]],
 ) -> None:
-    """`humanego NAME [--json]` lists `rows()`; `humanego NAME show ID` prints `show(ID)`."""
+    """`humanego NAME [--json]` lists `rows(registry)`; `humanego NAME show ID` prints
+    `show(registry, ID)`."""
     group = typer.Typer(help=help, invoke_without_command=True, no_args_is_help=False)
 
     @group.callback()
@@ -80,13 +85,17 @@ def list_command(
         as_json: bool = typer.Option(False, "--json", help="print a JSON list and nothing else"),
     ) -> None:
         if ctx.invoked_subcommand is None:
-            print_rows(rows(), as_json, columns)
+            with open_registry() as registry:
+                listed = rows(registry)
+            print_rows(listed, as_json, columns)
 
     @group.command("show")
     @one_line_errors
     def show_row(record_id: str = typer.Argument(..., help="the id to show")) -> None:
         """Print one whole record as JSON."""
-        sys.stdout.write(json.dumps(show(record_id), default=str, indent=2) + "\n")
+        with open_registry() as registry:
+            record = show(registry, record_id)
+        sys.stdout.write(json.dumps(record, default=str, indent=2) + "\n")
 
     app.add_typer(group, name=name)
 
@@ -115,6 +124,16 @@ def _cell(value: object) -> str:
     if isinstance(value, float):
         return f"{value:.3g}" if abs(value) < 1000 else f"{value:.0f}"
     return str(value)
+
+
+@contextmanager
+def open_registry() -> Iterator[Registry]:
+    """The registry the settings name (imported here: `--help` needs neither)."""
+    from storage.registry import Registry
+    from storage.settings import get_settings
+
+    with Registry.from_settings(get_settings()) as registry:
+        yield registry
 
 
 def configure_logging(verbose: bool = False) -> None:

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import typer
 
-from flows.cli.app import command, field, list_command, overrides_option
-from schemas.task_specs import DEFAULT_TASK
-from storage.settings import get_settings
+from flows.cli.app import command, field, list_command, open_registry, overrides_option
+from schemas.constants import DEFAULT_TASK
+
+if TYPE_CHECKING:
+    from storage.registry import Registry
 
 
 @command("evaluate")
@@ -43,10 +47,9 @@ def evaluate_command(
     )
     get_condition(params.condition)
     if policy == "trained":  # a bad run id fails here, before Prefect starts
-        from storage.registry import Registry
         from storage.training_runs import training_run
 
-        with Registry.from_settings(get_settings()) as registry:
+        with open_registry() as registry:
             training_run(registry, run)
     with use_server():
         row = evaluate(run_id=run, policy=policy, params=params)
@@ -57,24 +60,20 @@ def evaluate_command(
     )
 
 
-def _evals() -> list[dict]:
-    from storage.evaluations import evaluations
-    from storage.registry import Registry
-
-    with Registry.from_settings(get_settings()) as registry:
-        return [row.as_row() for row in evaluations(registry)]
-
-
-def _eval(evaluation_id: str) -> dict:
-    from storage.evaluations import evaluation
-    from storage.registry import Registry
-
-    with Registry.from_settings(get_settings()) as registry:
-        return evaluation(registry, evaluation_id).as_row()
-
-
 def _failures(row: dict) -> str:
     return ", ".join(f"{k} {v}" for k, v in sorted(row["failures"].items()))
+
+
+def _evals(registry: Registry) -> list[dict]:
+    from storage.evaluations import evaluations
+
+    return [row.as_row() for row in evaluations(registry)]
+
+
+def _eval(registry: Registry, evaluation_id: str) -> dict:
+    from storage.evaluations import evaluation
+
+    return evaluation(registry, evaluation_id).as_row()
 
 
 list_command(
@@ -110,11 +109,10 @@ def probe_command(
     from sim_eval.controller import GRASP_HORIZON
     from sim_eval.evaluate import EvalParams
     from sim_eval.probe import grasp_rule_fires, probe_policy, write_probe
-    from storage.registry import Registry
     from storage.training_runs import training_run
     from tasks.policy.inference import Policy
 
-    with Registry.from_settings(get_settings()) as registry:
+    with open_registry() as registry:
         run_dir = Path(training_run(registry, run).run_dir)
     params = apply_overrides(EvalParams(plan_every=3), overrides)
     rows, outcome = probe_policy(Policy.load(run_dir), seed, params)

@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
 from flows.cli.app import command, field, list_command
 from schemas.errors import HumanEgoError, NotFoundError
-from storage.settings import get_settings
+
+if TYPE_CHECKING:
+    from storage.registry import Registry
 
 
 @command("ingest")
@@ -21,7 +24,7 @@ def ingest_command(
 
     if inbox is not None and not inbox.is_dir():
         raise HumanEgoError(f"--inbox {inbox}: an existing folder of <task>/ upload folders")
-    with use_server():
+    with use_server(heartbeats=False):  # seconds long: a crash shows as the command's own error
         summary = ingest(str(inbox) if inbox is not None else None)
     for result in summary.results:
         if result.outcome == "rejected":
@@ -34,18 +37,12 @@ def ingest_command(
         raise typer.Exit(1)
 
 
-def _recordings() -> list[dict]:
-    from storage.registry import Registry
-
-    with Registry.from_settings(get_settings()) as registry:
-        return [recording.as_row() for recording in registry.recordings()]
+def _recordings(registry: Registry) -> list[dict]:
+    return [recording.as_row() for recording in registry.recordings()]
 
 
-def _recording(recording_id: str) -> dict:
-    from storage.registry import Registry
-
-    with Registry.from_settings(get_settings()) as registry:
-        row = registry.recording(recording_id)
+def _recording(registry: Registry, recording_id: str) -> dict:
+    row = registry.recording(recording_id)
     if row is None:
         raise NotFoundError(f"recording {recording_id!r}: not in the registry")
     return row.as_row()

@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import time
 import uuid
+from typing import TYPE_CHECKING
 
 import typer
 
-from flows.cli.app import command, field, list_command, overrides_option
-from storage.settings import get_settings
+from flows.cli.app import command, field, list_command, open_registry, overrides_option
+
+if TYPE_CHECKING:
+    from storage.registry import Registry
 
 
 def _preprocess_with_progress(task: str | None, recording: str | None, params):
@@ -21,10 +24,9 @@ def _preprocess_with_progress(task: str | None, recording: str | None, params):
     from rich.progress import Progress
 
     from flows.preprocess import preprocess
-    from storage.registry import Registry
     from tasks.pipeline import STAGES, select_recordings
 
-    with Registry.from_settings(get_settings()) as registry:
+    with open_registry() as registry:
         _, recordings = select_recordings(registry, task, recording)  # bad input fails here
     run_name = f"preprocess-{uuid.uuid4().hex[:12]}"
     runs_of_this_flow = FlowRunFilter(name=FlowRunFilterName(any_=[run_name]))
@@ -79,18 +81,16 @@ def preprocess_command(
     )
 
 
-def _datasets() -> list[dict]:
+def _datasets(registry: Registry) -> list[dict]:
     from storage.datasets import registered_datasets
-    from storage.registry import Registry
 
-    with Registry.from_settings(get_settings()) as registry:
-        return [dataset.as_row() for dataset in registered_datasets(registry)]
+    return [dataset.as_row() for dataset in registered_datasets(registry)]
 
 
-def _dataset(dataset_id: str) -> dict:
+def _dataset(registry: Registry, dataset_id: str) -> dict:
     from schemas.errors import NotFoundError
 
-    row = next((d for d in _datasets() if d["id"] == dataset_id), None)
+    row = next((d for d in _datasets(registry) if d["id"] == dataset_id), None)
     if row is None:
         raise NotFoundError(
             f"dataset {dataset_id!r}: not in the registry (see `humanego datasets`)"

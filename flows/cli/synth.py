@@ -7,8 +7,8 @@ from pathlib import Path
 import typer
 
 from flows.cli.app import command, overrides_option
+from schemas.constants import DEFAULT_TASK
 from schemas.errors import HumanEgoError
-from schemas.task_specs import DEFAULT_TASK
 
 
 @command("synth")

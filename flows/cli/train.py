@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import typer
 
-from flows.cli.app import command, field, list_command, overrides_option
-from storage.settings import get_settings
+from flows.cli.app import command, field, list_command, open_registry, overrides_option
+
+if TYPE_CHECKING:
+    from storage.registry import Registry
 
 
 @command("train")
@@ -20,33 +22,28 @@ def train_command(
     """Train a flow-matching policy on a dataset; prints the run id and its checkpoint."""
     from flows.service.local_server import use_server
     from flows.train import train
-    from storage.registry import Registry
     from storage.training_runs import training_run
     from tasks.policy.config import resolve_config
 
     resolve_config(profile, overrides)  # a bad key or value fails here, in one line
     with use_server():
         run_id = train(dataset_id=dataset, profile=profile, overrides=overrides)
-    with Registry.from_settings(get_settings()) as registry:
+    with open_registry() as registry:
         run = training_run(registry, run_id)
     last = run.metrics[-1] if run.metrics else {}
     typer.echo(f"run {run.id}: {run.status}, {last}\n{run.checkpoint}")
 
 
-def _runs() -> list[dict]:
-    from storage.registry import Registry
+def _runs(registry: Registry) -> list[dict]:
     from storage.training_runs import training_runs
 
-    with Registry.from_settings(get_settings()) as registry:
-        return [run.as_row() for run in training_runs(registry)]
+    return [run.as_row() for run in training_runs(registry)]
 
 
-def _run(run_id: str) -> dict:
-    from storage.registry import Registry
+def _run(registry: Registry, run_id: str) -> dict:
     from storage.training_runs import training_run
 
-    with Registry.from_settings(get_settings()) as registry:
-        return training_run(registry, run_id).as_row()
+    return training_run(registry, run_id).as_row()
 
 
 def _metric(key: str) -> Any:

@@ -10,10 +10,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from flows.cli.app import open_registry
 from schemas.errors import NotFoundError
 from storage.datasets import open_registered_dataset
-from storage.registry import Registry
-from storage.settings import get_settings
 
 
 def preview_dataset_episode(dataset_id: str, episode: int, out: Path | None) -> tuple[Path, Path]:
@@ -23,7 +22,7 @@ def preview_dataset_episode(dataset_id: str, episode: int, out: Path | None) -> 
     from tasks.pipeline import load_decoded, load_objects, load_rows
     from tasks.visual import VisualParams, episode_visual_frames, write_episode_preview
 
-    with Registry.from_settings(get_settings()) as registry:
+    with open_registry() as registry:
         dataset = open_registered_dataset(registry, dataset_id)
     metas = [m for m in dataset.episodes.to_pylist() if m["episode_index"] == episode]
     if not metas:

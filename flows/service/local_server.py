@@ -126,11 +126,16 @@ def ensure_server(settings: ServiceSettings) -> str:
 
 
 @contextlib.contextmanager
-def use_server(settings: ServiceSettings | None = None) -> Iterator[str]:
+def use_server(settings: ServiceSettings | None = None, heartbeats: bool = True) -> Iterator[str]:
     """Prefect settings for this process's flow runs: the data dir's Prefect home, a running
-    server (started if need be), its credentials, analytics off (no network here)."""
+    server (started if need be), its credentials, analytics off (no network here).
+
+    Without `heartbeats` the flow runs send none: they let the server notice a crashed run, which
+    matters for a long one, but a run's end waits up to a second for the heartbeat thread.
+    """
     from prefect.settings import (
         PREFECT_API_URL,
+        PREFECT_FLOWS_HEARTBEAT_FREQUENCY,
         PREFECT_HOME,
         PREFECT_SERVER_ANALYTICS_ENABLED,
         temporary_settings,
@@ -145,6 +150,8 @@ def use_server(settings: ServiceSettings | None = None) -> Iterator[str]:
         PREFECT_API_URL: url,
         PREFECT_SERVER_ANALYTICS_ENABLED: False,
     }
+    if not heartbeats:
+        update[PREFECT_FLOWS_HEARTBEAT_FREQUENCY] = None
     lease.touch()
     try:
         with temporary_settings(update), prefect_credentials(settings):

@@ -8,12 +8,12 @@
 
 from __future__ import annotations
 
-import json
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field
 
-from schemas.errors import HumanEgoError, first_validation_error
+from schemas.errors import HumanEgoError
+from schemas.overrides import apply_overrides
 
 
 class _Strict(BaseModel):
@@ -171,49 +171,6 @@ def _merge(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
     for key, value in update.items():
         out[key] = _merge(out[key], value) if isinstance(value, dict) else value
     return out
-
-
-def _leaf_paths(data: dict[str, Any], prefix: str = "") -> list[str]:
-    paths = []
-    for key, value in data.items():
-        path = f"{prefix}{key}"
-        paths += _leaf_paths(value, path + ".") if isinstance(value, dict) else [path]
-    return paths
-
-
-def _parse_value(raw: str) -> Any:
-    if raw.strip().lower() in ("none", "null"):
-        return None
-    try:
-        return json.loads(raw)
-    except json.JSONDecodeError:
-        return [part.strip() for part in raw.split(",")] if "," in raw else raw
-
-
-def apply_overrides(config: PolicyConfig, overrides: list[str]) -> PolicyConfig:
-    """Return `config` with `key=value` overrides applied; unknown keys and bad values raise."""
-    data = config.model_dump()
-    leaves = _leaf_paths(data)
-    for item in overrides:
-        key, sep, raw = item.partition("=")
-        key = key.strip()
-        if not sep or not key:
-            raise HumanEgoError(f"--set {item!r}: expected key=value")
-        matches = [p for p in leaves if p == key or p.endswith("." + key)]
-        if len(matches) != 1:
-            what = "unknown key" if not matches else f"ambiguous key ({', '.join(matches)})"
-            raise HumanEgoError(f"--set {key}: {what}; known keys: {', '.join(leaves)}")
-        *parents, leaf = matches[0].split(".")
-        node = data
-        for part in parents:
-            node = node[part]
-        node[leaf] = _parse_value(raw)
-        try:
-            PolicyConfig.model_validate(data)
-        except ValidationError as error:
-            _, message, _ = first_validation_error(error)
-            raise HumanEgoError(f"--set {item}: {message}") from None
-    return PolicyConfig.model_validate(data)
 
 
 def resolve_config(profile: str, overrides: list[str] | None = None) -> PolicyConfig:
