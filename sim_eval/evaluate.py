@@ -276,7 +276,7 @@ def run_trial(
     mp4, mcap = out_dir / f"trial-{seed:04d}.mp4", out_dir / f"trial-{seed:04d}.mcap"
     video = _Video(mp4, params.controller.control_hz)
     cycles = caged = 0
-    with RolloutLog(mcap, camera_every=params.camera_every) as rollout:
+    with RolloutLog(mcap, env.robot, camera_every=params.camera_every) as rollout:
         done, info = False, {}
         while not done:
             start = time.perf_counter()

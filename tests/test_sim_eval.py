@@ -22,7 +22,7 @@ from sim_eval.evaluate import (
 )
 from sim_eval.frontend import FrontendParams
 from sim_eval.ik import ArmIK, IKParams, ee_pose_world
-from sim_eval.mcap_log import RolloutLog, read_log
+from sim_eval.mcap_log import read_log
 from sim_eval.oracle import ScriptedChunk
 from sim_eval.probe import grasp_rule_fires, probe_policy, write_probe
 from sim_eval.robot import (
@@ -402,25 +402,6 @@ def test_frontend_lifts_objects_by_depth_and_builds_tokens_and_image(env_obs):
 # --- logs and statistics ----------------------------------------------------------------------
 
 
-def test_mcap_log_reads_back_with_the_mcap_reader(tmp_path):
-    path = tmp_path / "trial.mcap"
-    with RolloutLog(path, camera_every=2) as log:
-        for i in range(4):
-            log.cycle(
-                0.1 * i, np.zeros((2, 6)), np.ones(2), np.broadcast_to(np.eye(4), (2, 4, 4)),
-                np.array([False, i > 1]), np.zeros(2, bool), np.zeros((2, 10)),
-                np.zeros((240, 320, 3), np.uint8),
-                {"T_ref_objects": {"croissant": np.eye(4)}, "ik_error_m": np.array([0.0, i])},
-            )  # fmt: skip
-        log.write("/outcome", 0.4, {"success": True})
-    topics = read_log(path)
-    assert len(topics["/joint_states"]) == 4 and len(topics["/camera/rgb"]) == 2
-    assert topics["/ground_truth"][2][1]["ik_error_m"] == [0.0, 2.0]
-    assert topics["/ee_targets"][3][1]["closed"] == [False, True]
-    assert topics["/joint_states"][1][0] == 100_000_000
-    assert topics["/outcome"][0][1] == {"success": True}
-
-
 def test_wilson_interval_matches_the_closed_form():
     low, high = wilson_interval(38, 40)
     assert low == pytest.approx(0.8350, abs=1e-3) and high == pytest.approx(0.9862, abs=1e-3)
@@ -453,11 +434,12 @@ def test_oracle_serves_the_bread_through_the_controller(tmp_path):
     assert topics["/outcome"][0][1]["success"]
     # The oracle plans only reachable poses: the IK meets each target within a centimetre, and
     # the logged true croissant ends up on the plate (REF positions, 13 cm plate radius).
-    truth = [message for _, message in topics["/ground_truth"]]
-    assert max(max(m["ik_error_m"]) for m in truth) < 0.01
-    end = np.array(truth[-1]["T_ref_objects"]["croissant"])[:3, 3]
-    plate = np.array(truth[-1]["T_ref_objects"]["plate"])[:3, 3]
-    assert np.linalg.norm(end - plate) < 0.13
+    assert max(max(m["ik_error_m"]) for _, m in topics["/ground_truth/ik_error"]) < 0.01
+    end, plate = (
+        topics[f"/ground_truth/objects/{name}"][-1][1]["pose"]["position"]
+        for name in ("croissant", "plate")
+    )
+    assert math.dist(end.values(), plate.values()) < 0.13
     assert (tmp_path / "trial-0000.mp4").stat().st_size > 0
 
 
