@@ -32,6 +32,7 @@ from tasks.pipeline import (
     RowStageParams,
 )
 from tasks.retarget import RetargetParams
+from tests.fixtures.registry import register_frames_recording
 
 HUMANEGO = str(Path(sys.executable).parent / "humanego")
 HEAVY = ("prefect", "torch", "mujoco", "open3d", "cv2")
@@ -172,10 +173,11 @@ def test_serve_on_a_public_address_without_credentials_exits_with_one_line(
 
 
 def test_commands_share_one_local_server_that_refuses_calls_without_its_credentials(
-    data_settings: Settings, tmp_path: Path
+    data_settings: Settings, tmp_path: Path, frames_upload: Path
 ) -> None:
-    """Two ingests share one local server (started by the first); with credentials set, the API
-    refuses a call without them and serves the CLI's; `server stop` stops it."""
+    """Two ingests and a preprocess share one local server (started by the first); with
+    credentials set, the API refuses a call without them and serves the CLI's; `server stop`
+    stops it."""
     auth_file = tmp_path / "auth"
     auth_file.write_text("lab:s3cret\n")
     env = {k: v for k, v in os.environ.items() if not k.startswith("PREFECT_")}
@@ -188,6 +190,12 @@ def test_commands_share_one_local_server_that_refuses_calls_without_its_credenti
             )
             assert result.returncode == 0, result.stderr
             assert result.stdout.strip() == "accepted 0, rejected 0, duplicates 0, skipped 0"
+        recording_id = register_frames_recording(data_settings, frames_upload)
+        result = subprocess.run(  # its flow runs in a worker thread of the command
+            [HUMANEGO, "preprocess", "--task", "serve_bread"], env=env, capture_output=True,
+            text=True, timeout=400,
+        )  # fmt: skip
+        assert f"error: recording {recording_id}: phases:" in result.stderr
         server = json.loads(server_file.read_text())
         assert server["kind"] == "local"
         refused = httpx.post(f"{server['url']}/flow_runs/filter", json={}, timeout=30)
@@ -196,7 +204,10 @@ def test_commands_share_one_local_server_that_refuses_calls_without_its_credenti
             f"{server['url']}/flow_runs/filter", json={}, timeout=30, auth=("lab", "s3cret")
         )
         assert served.status_code == 200
-        assert len(served.json()) == 2  # both ingests ran on this one server
+        names = sorted(
+            run["flow_name"] if "flow_name" in run else run["name"] for run in served.json()
+        )
+        assert len(served.json()) == 3, names  # both ingests and the preprocess ran on it
     finally:
         stop = subprocess.run(
             [HUMANEGO, "server", "stop"], env=env, capture_output=True, text=True, timeout=120

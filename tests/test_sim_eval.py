@@ -506,10 +506,10 @@ def test_evaluate_flow_registers_one_oracle_evaluation(prefect_harness, data_set
 
     controller = ControllerParams(max_step_rad=0.1)
     frontend = FrontendParams(object_position="keypoint_centroid")
-    row = evaluate(
-        policy="oracle", trials=1, first_seed=1, plan_every=2, controller=controller,
-        frontend=frontend,
-    )  # fmt: skip
+    params = EvalParams(
+        trials=1, first_seed=1, plan_every=2, controller=controller, frontend=frontend
+    )
+    row = evaluate(policy="oracle", params=params)
     assert row["trials"] == 1 and row["successes"] == 1 and row["run_id"] == "oracle"
     with Registry.from_settings(data_settings) as registry:
         (stored,) = evaluations(registry)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextvars
 import time
 import uuid
 from typing import TYPE_CHECKING
@@ -35,7 +36,10 @@ def _preprocess_with_progress(task: str | None, recording: str | None, params):
         Progress(console=Console(stderr=True), transient=True) as progress,
         get_client(sync_client=True) as client,
     ):
+        # The worker thread runs in a copy of this context: Prefect's settings (the server's
+        # URL) are context variables, and a bare thread would start a temporary server.
         job = pool.submit(
+            contextvars.copy_context().run,
             preprocess.with_options(flow_run_name=run_name),
             task=task,
             recording_id=recording,
