@@ -58,10 +58,9 @@ def _run(
     """Run and print one agent's trials; returns the mean simulated episode length.
 
     `episode_s` projects trials per minute to episodes of that length (a capped run)."""
-    from sim_eval.env import RobotEnv
-    from sim_eval.evaluate import get_condition, run_trial
+    from sim_eval.evaluate import make_env, run_trial
 
-    env = RobotEnv(params.task, get_condition(params.condition), params=params.env)
+    env = make_env(params)
     totals = dict.fromkeys(PARTS, 0.0)
     sim_s, cycles = 0.0, 0
     start = time.perf_counter()

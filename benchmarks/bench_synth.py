@@ -18,13 +18,14 @@ import numpy as np
 
 def _seed_near(duration_s: float) -> tuple[int, float]:
     """The seed (of the first 50) whose scripted episode is closest to `duration_s`."""
-    from sim_eval.demonstration import script_demonstration
-    from sim_eval.scenes import sample_layout
+    from sim_eval.tasks import get_task
+
+    serve = get_task("serve_bread")
 
     best = (0, float("inf"))
     for seed in range(50):
         rng = np.random.default_rng(seed)
-        demo = script_demonstration(sample_layout("serve_bread", rng), rng)
+        demo = serve.script(serve.sample_layout(rng), rng)
         if abs(demo.duration_s - duration_s) < abs(best[1] - duration_s):
             best = (seed, demo.duration_s)
     return best
@@ -37,11 +38,14 @@ def _part_costs(upload: Path, frames: int = 60) -> tuple[float, float]:
     from sim_eval.ground_truth import read_ground_truth
     from sim_eval.head_camera import HeadCameraRenderer
     from sim_eval.synth import SynthParams
+    from sim_eval.tasks import get_task
 
     p = SynthParams()
     gt = read_ground_truth(upload)
     calibration_json = (upload / "device_calibration.json").read_text()
-    renderer = HeadCameraRenderer(gt.layout, calibration_json, p.width, p.render_size, p.fovy_deg)
+    renderer = HeadCameraRenderer(
+        get_task(gt.layout.task), gt.layout, calibration_json, p.width, p.render_size, p.fovy_deg
+    )
     T = gt.array("T_world_rgb")
     hand = [gt.array(f"right_{c}_world") for c in ("landmarks", "elbow", "shoulder")]
     objects = {o.name: gt.array(f"{o.name}_T_world") for o in gt.layout.objects}

@@ -1,4 +1,9 @@
-"""Task specs: what each inbox task folder means (DESIGN.md 4.1), looked up by name."""
+"""Task specs: what each inbox task folder means (DESIGN.md 4.1), looked up by name.
+
+The specs are data contracts that ingest and preprocessing read without the simulator, so the
+built-in ones live here; a simulated task (`sim_eval/tasks/<task>.py`) refers to its spec, and
+`register_task_spec` adds one at run time (a test's task, a lab's declared task).
+"""
 
 from __future__ import annotations
 
@@ -7,7 +12,7 @@ from typing import Literal
 from pydantic import BaseModel, Field
 
 from schemas.constants import DEFAULT_TASK
-from schemas.errors import UnknownTaskError
+from schemas.errors import HumanEgoError, UnknownTaskError
 
 
 class AppearanceHint(BaseModel):
@@ -34,7 +39,10 @@ class TaskSpec(BaseModel):
     objects: list[ObjectSpec]
     anchor: str  # the name of the anchor object (the manipulated object; ICT order, 2D trace)
     arms: list[Literal["left", "right"]]
-    scene: str  # the sim_eval scene of the same name
+    # Was the sim_eval scene's name; the simulator now finds a task by `name` (sim_eval.tasks).
+    # Kept because the spec is part of the objects and rows artefact keys (tasks/pipeline.py):
+    # dropping it would invalidate every cached artefact. Remove with the next stage version.
+    scene: str
     max_episode_s: float = Field(30.0, description="simulated evaluation timeout")
 
     def object(self, name: str) -> ObjectSpec:
@@ -70,13 +78,25 @@ SERVE_BREAD = TaskSpec(
     scene="serve_bread",
 )
 
-TASK_SPECS: dict[str, TaskSpec] = {spec.name: spec for spec in (SERVE_BREAD,)}
-assert DEFAULT_TASK in TASK_SPECS
+_TASK_SPECS: dict[str, TaskSpec] = {spec.name: spec for spec in (SERVE_BREAD,)}
+assert DEFAULT_TASK in _TASK_SPECS
+
+
+def register_task_spec(spec: TaskSpec) -> None:
+    """Make a task known by name; the same spec again is a no-op, another under its name an
+    error (two tasks must not share a folder name)."""
+    known = _TASK_SPECS.setdefault(spec.name, spec)
+    if known != spec:
+        raise HumanEgoError(f"task {spec.name!r} is declared twice, differently")
+
+
+def task_spec_names() -> list[str]:
+    return sorted(_TASK_SPECS)
 
 
 def get_task_spec(name: str) -> TaskSpec:
     try:
-        return TASK_SPECS[name]
+        return _TASK_SPECS[name]
     except KeyError:
-        known = ", ".join(sorted(TASK_SPECS))
+        known = ", ".join(task_spec_names())
         raise UnknownTaskError(f"unknown task {name!r}: expected one of {known}") from None

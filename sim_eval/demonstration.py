@@ -4,8 +4,9 @@ Everything is a function of time, so the same script is sampled at RGB frame tim
 frame times (hand tracking) and at 1 kHz (the closed-loop trajectory). The timeline follows the
 paper: walk in, a 1-2 s scene sweep with the scene static (appendix E.1, a pan or a walk-in),
 standing still while manipulating (E.2's MANIP: head below 0.03 m/s and 0.15 rad/s), and a final
-hold of at least 30 frames (E.2's FINISHED). The Serve Bread script (D.2) grasps the croissant
-from above, lifts, carries it over the plate, places and releases it, and retracts.
+hold of at least 30 frames (E.2's FINISHED). The motion primitives here (`walk_in_and_sweep`,
+`HandScript`'s rest, move and pause, `finish_demonstration`) are shared; a task's script
+(`SimTask.script`, e.g. sim_eval/tasks/serve_bread.py) strings them into its steps.
 """
 
 from __future__ import annotations
@@ -17,15 +18,13 @@ from pydantic import BaseModel, Field, model_validator
 from scipy.interpolate import PchipInterpolator
 from scipy.spatial.transform import Rotation, Slerp
 
-from schemas.errors import UnknownTaskError
 from schemas.geometry import gram_schmidt, invert_T, make_T, transform_points
 from sim_eval.human import (
     hand_landmarks_local,
     landmarks_world,
     opening_for_tip_distance,
-    pinch_frame_local,
 )
-from sim_eval.scenes import PLATE_THICKNESS, SceneLayout
+from sim_eval.scenes import ObjectLayout, SceneLayout, uniform
 from tasks.objects import SweepParams
 from tasks.retarget import RetargetParams, grasp_from_landmarks
 
@@ -91,29 +90,29 @@ REST_OPEN_MARGIN = 0.1
 
 
 class HandParams(BaseModel):
-    """Human variability of the Serve Bread hand motion."""
+    """Human variability of a pick-and-place hand motion (set on Serve Bread, appendix D.2)."""
 
     speed_scale: Range = (0.8, 1.25)
     transport_speed_mps: Range = (0.06, 0.09)  # slow enough to stay MANIP (E.2: 0.15 m/s)
-    # The pre-grasp hover before the final descent. The robot starts anywhere above the bread
+    # The pre-grasp hover before the final descent. The robot starts anywhere above the anchor
     # (appendix D.2; sim_eval/env.py EnvParams: the EE point 9.5-15.5 cm up, within 5 cm
     # sideways, the jaw up to 50 degrees off), so the demonstrations hover over the same region,
     # from every side, with a yaw error the hand corrects on the way down: a policy trained
-    # only on approaches from the person's side overshot a robot that starts behind the bread
+    # only on approaches from the person's side overshot a robot that starts behind the object
     # and stopped there.
     approach_height_m: Range = (0.08, 0.18)
     pre_grasp_offset_m: float = Field(0.05, ge=0)  # square half-size around the grasp point
     pre_grasp_yaw_deg: float = Field(40.0, ge=0)  # uniform yaw error at the hover
-    # Where along its long axis the croissant is pinched, from its centre: people do not aim
+    # Where along its long axis an elongated object is pinched, from its centre: people do not aim
     # for the exact middle, and a robot that arrives off-centre must still read as at the grasp.
     grasp_along_axis_m: float = Field(0.03, ge=0)
     lift_height_m: Range = (0.08, 0.13)
     approach_via_jitter_m: float = 0.05
     grasp_yaw_jitter_deg: float = 12.0
     finger_pitch_deg: Range = (20.0, 40.0)  # fingers lean forward from vertical
-    place_offset_m: float = 0.03  # release point around the plate centre
+    place_offset_m: float = 0.03  # release point around the target's centre
     place_yaw_deg: Range = (-25.0, 25.0)
-    squeeze: Range = (0.9, 1.0)  # tip distance at grasp as a fraction of the croissant width
+    squeeze: Range = (0.9, 1.0)  # tip distance at grasp as a fraction of the object's width
     tremor_m: float = 0.0006  # 7-11 Hz physiological tremor
     wander_m: float = 0.0015  # slow drift of the hand while holding a pose
     # The relaxed hand before reaching and after retracting. It must retarget to an OPEN
@@ -181,9 +180,10 @@ class Demonstration:
     sweep_kind: str  # "pan" or "walk"
     head_keys: list[HeadKey]
     hand_keys: list[HandKey]
+    held_object: str  # the object the hand carries between attach and detach
     t_attach_s: float
     t_detach_s: float
-    T_pinch_object: np.ndarray  # croissant in the pinch frame while held
+    T_pinch_object: np.ndarray  # the held object in the pinch frame while held
     sway: np.ndarray  # (K, 4) head sway sinusoids: amplitude, freq Hz, phase, channel
     tremor: np.ndarray  # (K, 4) hand tremor sinusoids: amplitude, freq Hz, phase, axis
     # Until the first hand keyframe the resting hand moves with the body (walk-in, sweep).
@@ -271,15 +271,15 @@ class Demonstration:
 
     # --- objects ---------------------------------------------------------------------------
     def object_poses(self, t_s: np.ndarray) -> dict[str, np.ndarray]:
-        """(N, 4, 4) T_world_object per object: the croissant rides in the pinch while held."""
+        """(N, 4, 4) T_world_object per object: the held object rides in the pinch while held."""
         t = np.asarray(t_s, dtype=np.float64)
         poses = {o.name: np.repeat(o.T[None], len(t), axis=0) for o in self.layout.objects}
         held = self.grasped(t)
         T_pinch, _ = self.pinch_pose(np.where(held, t, self.t_attach_s))
         carried = T_pinch @ self.T_pinch_object
         final = self.pinch_pose(np.array([self.t_detach_s]))[0][0] @ self.T_pinch_object
-        poses["croissant"][held] = carried[held]
-        poses["croissant"][t >= self.t_detach_s] = final
+        poses[self.held_object][held] = carried[held]
+        poses[self.held_object][t >= self.t_detach_s] = final
         return poses
 
 
@@ -309,65 +309,66 @@ def _elbow(shoulder: np.ndarray, wrist: np.ndarray) -> np.ndarray:
     return joint
 
 
-def _u(rng: np.random.Generator, r: Range) -> float:
-    return float(rng.uniform(*r))
-
-
-def _pinch_rotation(jaw_world: np.ndarray, fingers_world: np.ndarray) -> np.ndarray:
+def pinch_rotation(jaw_world: np.ndarray, fingers_world: np.ndarray) -> np.ndarray:
     """World pinch frame: x along the jaw (thumb -> index), y along the fingers."""
     return gram_schmidt(jaw_world, fingers_world)
 
 
-def script_serve_bread(
-    layout: SceneLayout, rng: np.random.Generator, params: DemoParams | None = None
-) -> Demonstration:
-    """Sample one Serve Bread demonstration for a layout."""
-    p = params or DemoParams()
-    tl, hp = p.timeline, p.hand
-    croissant, plate = layout.object("croissant"), layout.object("plate")
-    table_h = layout.table_height_m
-    pair_mid = 0.5 * (croissant.T[:3, 3] + plate.T[:3, 3])
+@dataclass(frozen=True)
+class HeadTimeline:
+    """The head's keyframes up to manipulation: walk in, settle, sweep, settle (E.1, E.2)."""
 
-    # --- head keyframes ---------------------------------------------------------------------
+    keys: list[HeadKey]
+    bounds: list[tuple[str, float, float]]  # (phase, start_s, end_s)
+    sweep_kind: str  # "pan" or "walk"
+    t_manip_s: float  # manipulation starts: the head is still from here on
+    manip_ypr: np.ndarray  # (3,) the head's orientation while manipulating
+
+
+def walk_in_and_sweep(
+    focus: np.ndarray, table_h: float, rng: np.random.Generator, tl: TimelineParams
+) -> HeadTimeline:
+    """Walk up to the table facing `focus` (3,), sweep the scene by a pan or a short walk-in
+    (appendix E.1), and settle to manipulate."""
     eye = np.array(
         [
-            pair_mid[0] + rng.uniform(-0.05, 0.08),
-            -_u(rng, tl.stand_distance_m),
-            table_h + _u(rng, tl.eye_height_above_table_m),
+            focus[0] + rng.uniform(-0.05, 0.08),
+            -uniform(rng, tl.stand_distance_m),
+            table_h + uniform(rng, tl.eye_height_above_table_m),
         ]
     )
-    to_mid = pair_mid - eye
+    to_mid = focus - eye
     look_yaw = -np.arctan2(to_mid[0], to_mid[1])
     look_pitch = -np.arctan2(-to_mid[2], np.linalg.norm(to_mid[:2]))
-    start = eye + np.array([rng.uniform(-0.15, 0.15), -_u(rng, tl.walk_in_distance_m), 0.0])
+    start = eye + np.array([rng.uniform(-0.15, 0.15), -uniform(rng, tl.walk_in_distance_m), 0.0])
     t = 0.0
     keys = [HeadKey(t, start, np.array([rng.uniform(-0.1, 0.1), -0.3, 0.0]))]
     bounds: list[tuple[str, float, float]] = []
-    walk_s = _u(rng, tl.walk_in_s)
+    walk_s = uniform(rng, tl.walk_in_s)
     sweep_kind = "walk" if rng.random() < tl.walk_sweep_probability else "pan"
-    sweep_s = _u(rng, tl.sweep_s)
+    sweep_s = uniform(rng, tl.sweep_s)
     if sweep_kind == "pan":
-        amp = np.deg2rad(_u(rng, tl.sweep_pan_deg))
+        amp = np.deg2rad(uniform(rng, tl.sweep_pan_deg))
         keys.append(
             HeadKey(walk_s, eye.copy(), np.array([look_yaw + amp * 0.3, look_pitch * 0.8, 0.0]))
         )
         bounds.append(("walk_in", 0.0, walk_s))
-        t = walk_s + _u(rng, tl.settle_s)
+        t = walk_s + uniform(rng, tl.settle_s)
         keys.append(HeadKey(t, eye.copy(), np.array([look_yaw + amp, look_pitch, 0.0])))
         bounds.append(("settle", walk_s, t))
-        shift = np.array([_u(rng, tl.sweep_pan_step_m), 0.0, 0.0])
+        shift = np.array([uniform(rng, tl.sweep_pan_step_m), 0.0, 0.0])
         keys.append(HeadKey(t + sweep_s, eye + shift, np.array([look_yaw - amp, look_pitch, 0.0])))
     else:
-        back = np.array([0.0, -_u(rng, tl.sweep_walk_m), 0.0])
+        back = np.array([0.0, -uniform(rng, tl.sweep_walk_m), 0.0])
         keys.append(HeadKey(walk_s, eye + back, np.array([look_yaw, look_pitch * 0.9, 0.0])))
         bounds.append(("walk_in", 0.0, walk_s))
-        t = walk_s + _u(rng, tl.settle_s)
+        t = walk_s + uniform(rng, tl.settle_s)
         keys.append(HeadKey(t, eye + back, np.array([look_yaw, look_pitch, 0.0])))
         bounds.append(("settle", walk_s, t))
         keys.append(HeadKey(t + sweep_s, eye.copy(), np.array([look_yaw, look_pitch, 0.0])))
     bounds.append(("sweep", t, t + sweep_s))
     t += sweep_s
-    settle = _u(rng, tl.settle_s)
+    settle = uniform(rng, tl.settle_s)
     manip_ypr = np.array(
         [
             look_yaw + rng.uniform(-0.05, 0.05),
@@ -377,88 +378,127 @@ def script_serve_bread(
     )
     keys.append(HeadKey(t + settle, keys[-1].pos.copy(), manip_ypr))
     bounds.append(("settle", t, t + settle))
-    t_manip = t + settle
+    return HeadTimeline(keys, bounds, sweep_kind, t + settle, manip_ypr)
 
-    # --- hand keyframes ---------------------------------------------------------------------
-    speed = _u(rng, hp.speed_scale)
-    yaw_c = np.arctan2(croissant.T[1, 0], croissant.T[0, 0])  # croissant long axis yaw
-    jaw = np.array([-np.sin(yaw_c), np.cos(yaw_c), 0.0])  # across the croissant, away from us
-    jaw = _rotz(np.deg2rad(rng.normal(0.0, hp.grasp_yaw_jitter_deg / 2))) @ jaw
-    lean = np.deg2rad(_u(rng, hp.finger_pitch_deg))
+
+class HandScript:
+    """The right hand's keyframes, one motion primitive at a time: each step is a minimum-jerk
+    segment from the last key (`Demonstration.pinch_pose`), its duration from a speed."""
+
+    def __init__(
+        self,
+        head: HeadTimeline,
+        table_h: float,
+        rng: np.random.Generator,
+        hp: HandParams,
+        speed: float,
+    ) -> None:
+        self.rng, self.hp, self.table_h, self.speed = rng, hp, table_h, speed
+        T_head_manip = make_T(_view_rotation(head.manip_ypr)[0] @ _R_VIEW_RGB, head.keys[-1].pos)
+        shoulder = shoulder_position(T_head_manip[None])[0]
+        self.rest_pos = shoulder + np.array([0.04, 0.02, -0.6])  # arm hanging by the side
+        self.R_rest = pinch_rotation(np.array([0.0, 1.0, 0.0]), np.array([0.1, 0.0, -1.0]))
+        self.keys: list[HandKey] = []
+
+    @property
+    def t(self) -> float:
+        """The time of the last key (s)."""
+        return self.keys[-1].t
+
+    def key(self, dt: float, pos: np.ndarray, R: np.ndarray, opening: float) -> float:
+        """A key `dt` after the last one; its time."""
+        tk = (self.keys[-1].t if self.keys else 0.0) + dt
+        self.keys.append(HandKey(tk, make_T(R, pos), opening))
+        return tk
+
+    def rest(self, t_s: float) -> float:
+        """The relaxed hand by the side at time `t_s` (the first key: manipulation starts)."""
+        return self.key(t_s, self.rest_pos, self.R_rest, self.hp.rest_opening)
+
+    def pause(self, dt: float, opening: float | None = None) -> float:
+        """Stay where the hand is for `dt`; the fingers close or open to `opening` meanwhile."""
+        last = self.keys[-1]
+        R, pos = last.T_world_pinch[:3, :3], last.T_world_pinch[:3, 3]
+        return self.key(dt, pos, R, last.opening if opening is None else opening)
+
+    def move(
+        self, pos: np.ndarray, R: np.ndarray, opening: float, speed_mps: float, min_s: float
+    ) -> float:
+        """Move to a pose at `speed_mps` (taking at least `min_s`), scaled by the person's pace."""
+        start = self.keys[-1].T_world_pinch[:3, 3]
+        dt = max(min_s, float(np.linalg.norm(pos - start)) / speed_mps) / self.speed
+        return self.key(dt, pos, R, opening)
+
+    def via_in_front_of_table(self, toward: np.ndarray, height: float) -> np.ndarray:
+        """A via point just in front of the table's edge: the hand rises before it reaches."""
+        jitter = self.rng.normal(0.0, self.hp.approach_via_jitter_m, 3)
+        x = 0.5 * (self.rest_pos[0] + toward[0]) + jitter[0]
+        return np.array([x, -0.06 + 0.3 * jitter[1], self.table_h + height + abs(jitter[2])])
+
+
+def rotz(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True)
+class TopGrasp:
+    """Where and how a hand grasps an object from above: across its width, fingers leaning
+    forward, with the hover it descends from."""
+
+    point: np.ndarray  # (3,) the pinch point
+    R: np.ndarray  # (3, 3) the pinch frame at the grasp
+    opening: float  # the hand's opening on the object
+    pre: np.ndarray  # (3,) the hover above it
+    R_pre: np.ndarray  # (3, 3) the hover's frame, off in yaw
+
+
+def plan_top_grasp(obj: ObjectLayout, rng: np.random.Generator, hp: HandParams) -> TopGrasp:
+    """A person's grasp from above of an object whose long axis is its x (appendix D.2)."""
+    yaw = np.arctan2(obj.T[1, 0], obj.T[0, 0])  # the object's long axis yaw
+    jaw = np.array([-np.sin(yaw), np.cos(yaw), 0.0])  # across the object, away from us
+    jaw = rotz(np.deg2rad(rng.normal(0.0, hp.grasp_yaw_jitter_deg / 2))) @ jaw
+    lean = np.deg2rad(uniform(rng, hp.finger_pitch_deg))
     fingers = (
         np.array([0.25, 0.0, 0.0])
         + np.sin(lean) * np.array([0, 1.0, 0])
         - np.array([0, 0, np.cos(lean)])
     )
-    R_grasp = _pinch_rotation(jaw, fingers)
+    R = pinch_rotation(jaw, fingers)
     along = rng.uniform(-hp.grasp_along_axis_m, hp.grasp_along_axis_m)
-    grasp_point = croissant.T[:3, 3] + along * croissant.T[:3, 0]
-    width = croissant.size_m[1]
-    open_grasp = opening_for_tip_distance(width * _u(rng, hp.squeeze))
+    point = obj.T[:3, 3] + along * obj.T[:3, 0]
+    opening = opening_for_tip_distance(obj.size_m[1] * uniform(rng, hp.squeeze))
     hover = rng.uniform(-hp.pre_grasp_offset_m, hp.pre_grasp_offset_m, 2)
-    pre = grasp_point + np.array([*hover, _u(rng, hp.approach_height_m)])
+    pre = point + np.array([*hover, uniform(rng, hp.approach_height_m)])
     yaw_error = np.deg2rad(rng.uniform(-hp.pre_grasp_yaw_deg, hp.pre_grasp_yaw_deg))
-    R_pre = _rotz(yaw_error) @ R_grasp
+    return TopGrasp(point, R, opening, pre, rotz(yaw_error) @ R)
 
-    def in_front_of_table(toward: np.ndarray, height: float) -> np.ndarray:
-        """A via point just in front of the table's edge: the hand rises before it reaches."""
-        jitter = rng.normal(0.0, hp.approach_via_jitter_m, 3)
-        x = 0.5 * (rest_pos[0] + toward[0]) + jitter[0]
-        return np.array([x, -0.06 + 0.3 * jitter[1], table_h + height + abs(jitter[2])])
 
-    T_head_manip = make_T(_view_rotation(manip_ypr)[0] @ _R_VIEW_RGB, keys[-1].pos)
-    shoulder = shoulder_position(T_head_manip[None])[0]
-    rest_pos = shoulder + np.array([0.04, 0.02, -0.6])  # arm hanging by the side
-    R_rest = _pinch_rotation(np.array([0.0, 1.0, 0.0]), np.array([0.1, 0.0, -1.0]))
-    via = in_front_of_table(pre, 0.16)
+def turn_between(R_a: np.ndarray, R_b: np.ndarray, fraction: float) -> np.ndarray:
+    """(3, 3) the rotation `fraction` of the way from R_a to R_b (SLERP)."""
+    return Slerp([0, 1], Rotation.from_matrix([R_a, R_b]))(fraction).as_matrix()
 
-    lift = grasp_point + np.array([0.0, 0.0, _u(rng, hp.lift_height_m)])
-    place_xy = plate.T[:2, 3] + rng.uniform(-hp.place_offset_m, hp.place_offset_m, 2)
-    place_z = table_h + 0.6 * PLATE_THICKNESS + croissant.size_m[2] / 2 + 0.002
-    place = np.array([*place_xy, place_z])
-    above_place = place + np.array([0.0, 0.0, lift[2] - grasp_point[2]])
-    R_place = _rotz(np.deg2rad(_u(rng, hp.place_yaw_deg))) @ R_grasp
 
-    def dur(a: np.ndarray, b: np.ndarray, v: float, lo: float) -> float:
-        return max(lo, float(np.linalg.norm(b - a)) / v) / speed
-
-    v_transport = _u(rng, hp.transport_speed_mps)
-    hand_keys: list[HandKey] = []
-
-    def key(dt: float, pos: np.ndarray, R: np.ndarray, opening: float) -> float:
-        tk = (hand_keys[-1].t if hand_keys else 0.0) + dt
-        hand_keys.append(HandKey(tk, make_T(R, pos), opening))
-        return tk
-
-    key(t_manip, rest_pos, R_rest, hp.rest_opening)
-    key(rng.uniform(0.0, 0.3), rest_pos, R_rest, hp.rest_opening)
-    key(
-        dur(rest_pos, via, 0.35, 0.7),
-        via,
-        Slerp([0, 1], Rotation.from_matrix([R_rest, R_pre]))(0.6).as_matrix(),
-        0.9,
-    )
-    key(dur(via, pre, 0.3, 0.6), pre, R_pre, 1.0)
-    key(dur(pre, grasp_point, 0.08, 0.8), grasp_point, R_grasp, open_grasp + 0.25)
-    t_attach = key(rng.uniform(0.35, 0.6) / speed, grasp_point, R_grasp, open_grasp)
-    key(dur(grasp_point, lift, 0.08, 0.7), lift, R_grasp, open_grasp)
-    key(dur(lift, above_place, v_transport, 1.0), above_place, R_place, open_grasp)
-    key(dur(above_place, place, 0.06, 0.8), place, R_place, open_grasp)
-    key(rng.uniform(0.15, 0.35), place, R_place, open_grasp)
-    t_detach = hand_keys[-1].t
-    key(rng.uniform(0.35, 0.55) / speed, place, R_place, 1.0)
-    up = place + np.array([0.0, -0.03, 0.08])
-    key(dur(place, up, 0.1, 0.6), up, R_place, 1.0)
-    back = in_front_of_table(up, 0.12)
-    R_back = Slerp([0, 1], Rotation.from_matrix([R_place, R_rest]))(0.5).as_matrix()
-    key(dur(up, back, 0.3, 0.6), back, R_back, 0.85)
-    t_done = key(dur(back, rest_pos, 0.35, 0.7), rest_pos, R_rest, hp.rest_opening)
-    bounds.append(("manipulation", t_manip, t_done))
-    hold = _u(rng, tl.hold_s)
+def finish_demonstration(
+    layout: SceneLayout,
+    head: HeadTimeline,
+    hand: HandScript,
+    held: str,
+    t_attach_s: float,
+    t_detach_s: float,
+    tl: TimelineParams,
+) -> Demonstration:
+    """End the manipulation with the hand back at rest, hold still (E.2's FINISHED), and add
+    the head's sway and the hand's tremor; `held` rides in the pinch between attach and detach."""
+    rng, hp = hand.rng, hand.hp
+    keys, bounds = head.keys, head.bounds
+    t_done = hand.t
+    bounds.append(("manipulation", head.t_manip_s, t_done))
+    hold = uniform(rng, tl.hold_s)
     duration = t_done + hold
-    key(hold, rest_pos, R_rest, hp.rest_opening)
+    hand.pause(hold)
     bounds.append(("hold", t_done, duration + 1e-9))
-    keys.append(HeadKey(duration, keys[-1].pos.copy(), manip_ypr.copy()))
+    keys.append(HeadKey(duration, keys[-1].pos.copy(), head.manip_ypr.copy()))
 
     sway = np.array(
         [
@@ -499,11 +539,12 @@ def script_serve_bread(
         layout=layout,
         duration_s=duration,
         phase_bounds=bounds,
-        sweep_kind=sweep_kind,
+        sweep_kind=head.sweep_kind,
         head_keys=keys,
-        hand_keys=hand_keys,
-        t_attach_s=t_attach,
-        t_detach_s=t_detach,
+        hand_keys=hand.keys,
+        held_object=held,
+        t_attach_s=t_attach_s,
+        t_detach_s=t_detach_s,
         T_pinch_object=np.eye(4),
         sway=sway,
         tremor=tremor,
@@ -511,32 +552,10 @@ def script_serve_bread(
     )
     # The resting hand's place in the body frame at the start of manipulation (sway included),
     # so that it does not jump when the keyframes take over.
-    T_body = body_frame(demo.T_world_rgb(np.array([t_manip])))[0]
-    object.__setattr__(demo, "T_body_rest", invert_T(T_body) @ hand_keys[0].T_world_pinch)
-    # The croissant's pose in the pinch frame at the moment of attachment (tremor included).
-    T_pinch_at_attach = demo.pinch_pose(np.array([t_attach]))[0][0]
-    object.__setattr__(demo, "T_pinch_object", invert_T(T_pinch_at_attach) @ croissant.T)
+    T_body = body_frame(demo.T_world_rgb(np.array([head.t_manip_s])))[0]
+    object.__setattr__(demo, "T_body_rest", invert_T(T_body) @ hand.keys[0].T_world_pinch)
+    # The held object's pose in the pinch frame at the moment of attachment (tremor included).
+    T_pinch_at_attach = demo.pinch_pose(np.array([t_attach_s]))[0][0]
+    T_object = layout.object(held).T
+    object.__setattr__(demo, "T_pinch_object", invert_T(T_pinch_at_attach) @ T_object)
     return demo
-
-
-def _rotz(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def script_demonstration(
-    layout: SceneLayout, rng: np.random.Generator, params: DemoParams | None = None
-) -> Demonstration:
-    if layout.task == "serve_bread":
-        return script_serve_bread(layout, rng, params)
-    raise UnknownTaskError(f"no demonstration script for task {layout.task!r}")
-
-
-__all__ = [
-    "PAPER_MODE",
-    "PHASES",
-    "DemoParams",
-    "Demonstration",
-    "pinch_frame_local",
-    "script_demonstration",
-]

@@ -1,6 +1,6 @@
 """A gymnasium-style environment of the simulated bimanual WidowX AI rig (appendix G.2).
 
-    env = RobotEnv("serve_bread")
+    env = RobotEnv(get_task(name))              # sim_eval.tasks
     obs = env.reset(seed)                       # a fresh layout (appendix D.2) per seed
     obs, done, info = env.step(RobotCommand(q_target, gripper_closed))
 
@@ -8,13 +8,13 @@ One `step` is one control cycle (10 Hz of simulated time, appendix G.3): the joi
 targets are interpolated linearly across the cycle's physics steps, then the static camera
 renders RGB and a segmentation (depth on request: the frontend needs it once per episode).
 `reset` also leaves `scene_observation`, an RGB-D frame of the settled scene with the arms at
-home, taken before the task arm moves to its start pose above the bread: the frontend finds and
+home, taken before the task arm moves to its start pose above the anchor: the frontend finds and
 lifts the objects in it, as the human side triangulates them from a sweep that no hand hides
 (appendix E.1). Lifted from the first observation instead, the bread was 2.7-4.4 cm off in 3 of
 10 seeds where the gripper hid part of it.
 `info["outcome"]` is the task check's verdict once the episode is decided (sim_eval/success.py).
-The environment also exposes the true object poses; only the scripted oracle and the success
-check read them.
+The environment also exposes the true object poses and contacts; only the scripted oracle and
+the success check read them.
 """
 
 from __future__ import annotations
@@ -28,11 +28,11 @@ from pydantic import BaseModel, Field
 
 from schemas.constants import HANDS
 from schemas.geometry import invert_T, make_T
-from schemas.task_specs import TaskSpec, get_task_spec
+from schemas.task_specs import TaskSpec
 from sim_eval.ik import ArmIK, ee_pose_world
 from sim_eval.robot import GRIPPER_MAX_M, RobotModel, RobotSceneParams, build_robot_model
-from sim_eval.scenes import SceneCondition, sample_layout
-from sim_eval.success import ContactSnapshot, ServeBreadCheck, ServeBreadParams
+from sim_eval.scenes import SceneCondition
+from sim_eval.task import SimTask
 
 START_POSE_TRIES = 20
 
@@ -40,12 +40,12 @@ START_POSE_TRIES = 20
 class EnvParams(BaseModel):
     control_hz: float = Field(10.0, gt=0)  # appendix G.3: the loop runs at ~10 Hz
     settle_s: float = Field(0.3, ge=0)  # objects settle before the first observation
-    # D.2: "the right arm starts from an arbitrary, non-aligned pose above the bread".
+    # D.2: "the right arm starts from an arbitrary, non-aligned pose above the bread" (above
+    # the task's anchor).
     start_height_m: tuple[float, float] = (0.095, 0.155)  # EE point above the bread centre
     start_offset_m: float = Field(0.05, ge=0)  # horizontal jitter of the start point
     start_yaw_deg: tuple[float, float] = (-50.0, 50.0)  # jaw axis relative to the bread's
     start_tilt_deg: tuple[float, float] = (0.0, 15.0)
-    success: ServeBreadParams = Field(default_factory=ServeBreadParams)
     max_episode_s: float | None = None  # None: the task spec's limit
 
 
@@ -99,12 +99,13 @@ class RobotEnv:
 
     def __init__(
         self,
-        task: str,
+        task: SimTask,
         condition: SceneCondition | None = None,
         scene_params: RobotSceneParams | None = None,
         params: EnvParams | None = None,
     ) -> None:
-        self.task_spec: TaskSpec = get_task_spec(task)
+        self.task = task
+        self.task_spec: TaskSpec = task.spec
         self.condition = condition or SceneCondition()
         self.scene_params = scene_params or RobotSceneParams()
         self.params = params or EnvParams()
@@ -118,13 +119,13 @@ class RobotEnv:
     # --- episode -------------------------------------------------------------------------------
     def reset(self, seed: int) -> RobotObservation:
         rng = np.random.default_rng(seed)
-        layout = sample_layout(self.task_spec.scene, rng, self.condition)
+        layout = self.task.sample_layout(rng, self.condition)
         self.close()
-        self.robot = robot = build_robot_model(layout, self.scene_params)
+        self.robot = robot = build_robot_model(self.task, layout, self.scene_params)
         self.model, self.data = robot.model, mujoco.MjData(robot.model)
         self._renderer = mujoco.Renderer(self.model, robot.height, robot.width)
         self.ik = {side: ArmIK(robot, side) for side in HANDS}
-        self._closed = np.zeros(2, dtype=bool)
+        self.gripper_closed = np.zeros(2, dtype=bool)  # the commanded closed flags
         q_home = {side: arm.home_q for side, arm in robot.arms.items()}
         q_start = dict(q_home)
         for side in self.task_spec.arms:
@@ -136,10 +137,12 @@ class RobotEnv:
         self.scene_observation = self.observe(depth=True) if self.segmentation else None
         self._place_arms(q_start)
         self.data.time = 0.0
-        self.check = ServeBreadCheck(self.params.success)
-        self._body = {o.name: self.model.body(o.name).id for o in layout.objects}
-        self._table_geoms = {self.model.geom("table_top").id, self.model.geom("floor").id}
-        self._arm_geoms = set(np.nonzero(robot.geom_labels == 1)[0]) | set(
+        self.check = self.task.make_check()
+        # What the success check reads of contacts: the objects' bodies, the table (and the
+        # floor) and every geom of either arm.
+        self.object_bodies = {o.name: self.model.body(o.name).id for o in layout.objects}
+        self.table_geoms = {self.model.geom("table_top").id, self.model.geom("floor").id}
+        self.arm_geoms = set(np.nonzero(robot.geom_labels == 1)[0]) | set(
             np.nonzero(robot.geom_labels == 2)[0]
         )
         return self.observe()
@@ -176,12 +179,12 @@ class RobotEnv:
 
     def step(self, command: RobotCommand) -> tuple[RobotObservation, bool, dict]:
         """One control cycle: track the joint targets, advance physics, score, observe."""
-        self._closed = np.asarray(command.gripper_closed, dtype=bool)
+        self.gripper_closed = np.asarray(command.gripper_closed, dtype=bool)
         for side, arm in zip(HANDS, self.robot.arms.values(), strict=True):
             h = HANDS.index(side)
-            self.data.ctrl[arm.gripper_actuator] = 0.0 if self._closed[h] else GRIPPER_MAX_M
+            self.data.ctrl[arm.gripper_actuator] = 0.0 if self.gripper_closed[h] else GRIPPER_MAX_M
         self._simulate(np.asarray(command.q_target, dtype=np.float64), 1.0 / self.params.control_hz)
-        outcome = self.check.update(self.snapshot())
+        outcome = self.check.step(self)
         limit = self.params.max_episode_s or self.task_spec.max_episode_s
         if outcome is None and self.data.time >= limit - 1e-9:
             outcome = self.check.finish()
@@ -234,7 +237,7 @@ class RobotEnv:
             gripper_opening=np.array(
                 [self.data.qpos[a.gripper_qpos] / GRIPPER_MAX_M for a in arms]
             ),
-            gripper_closed=self._closed.copy(),
+            gripper_closed=self.gripper_closed.copy(),
             T_cam_ee=np.stack([T_cam_world @ ee_pose_world(robot, self.data, a) for a in arms]),
         )
 
@@ -242,41 +245,8 @@ class RobotEnv:
         """True T_world_object of each task object (privileged: oracle and checks only)."""
         return {
             name: make_T(self.data.xmat[b].reshape(3, 3), self.data.xpos[b])
-            for name, b in self._body.items()
+            for name, b in self.object_bodies.items()
         }
-
-    def snapshot(self) -> ContactSnapshot:
-        """The anchor's contacts and motion for the success check."""
-        robot, d = self.robot, self.data
-        bread = set(robot.object_geoms[self.task_spec.anchor].tolist())
-        plate = {
-            int(g)
-            for o in self.task_spec.objects
-            if o.name != self.task_spec.anchor
-            for g in robot.object_geoms[o.name]
-        }
-        on_plate = on_table = in_gripper = False
-        for c in d.contact[: d.ncon]:
-            g1, g2 = int(c.geom1), int(c.geom2)
-            other = g2 if g1 in bread else g1 if g2 in bread else None
-            if other is None:
-                continue
-            on_plate |= other in plate
-            on_table |= other in self._table_geoms
-            in_gripper |= other in self._arm_geoms
-        b = self._body[self.task_spec.anchor]
-        size = robot.layout.object(self.task_spec.anchor).size_m
-        adr = self.model.body_dofadr[b]
-        side = HANDS.index(self.task_spec.arms[0])
-        return ContactSnapshot(
-            time_s=float(d.time),
-            bread_on_plate=on_plate,
-            bread_on_table=on_table,
-            bread_in_gripper=in_gripper,
-            bread_lift_m=float(d.xpos[b, 2] - size[2] / 2 - robot.layout.table_height_m),
-            bread_speed_mps=float(np.linalg.norm(d.qvel[adr : adr + 3])),
-            gripper_closed=bool(self._closed[side]),
-        )
 
     def ik_targets(self, T_cam_ee: np.ndarray, active: np.ndarray) -> np.ndarray:
         """(2, 6) joint targets: camera-frame EE targets through each arm's hand–eye extrinsic

@@ -5,7 +5,8 @@ its 95% Wilson interval and the failure breakdown.
 The loop of one trial, at 10 Hz of simulated time (appendix G.3):
     frame -> frontend (mask, inpaint, render, tokens) -> plan (K = 50) -> controller
     (waypoint, blend, EMA/SLERP, cage, grasp rule) -> hand–eye + IK -> joint targets -> physics
-An agent is a trained policy (`tasks.policy.inference.Policy`, loaded from a run) or the
+The task (`sim_eval.tasks.get_task`) brings the scene, the success check and its failure modes.
+An agent is a trained policy (`tasks.policy.inference.Policy`, loaded from a run) or the task's
 scripted oracle (`sim_eval.oracle`), which reads the true object poses and needs no frontend.
 The policy plans every cycle as in the paper; `plan_every` > 1 (a CPU too slow for 10 Hz)
 lets the controller execute the stored trajectory between plans.
@@ -39,31 +40,13 @@ from sim_eval.frontend import (
     RobotFrontend,
 )
 from sim_eval.mcap_log import RolloutLog
-from sim_eval.oracle import ServeBreadOracle
 from sim_eval.robot import SEG_ARM, SEG_FIRST_OBJECT
-from sim_eval.scenes import SceneCondition
-from sim_eval.success import FAILURE_MODES
+from sim_eval.scenes import get_condition
+from sim_eval.task import SimTask
+from sim_eval.tasks import get_task
 
 log = logging.getLogger(__name__)
 ARM_LABELS = tuple(SEG_ARM.values())  # the segmentation labels the frontend masks out
-
-# Section 4.3: one factor at a time against the nominal scene.
-CONDITIONS: dict[str, SceneCondition] = {
-    "nominal": SceneCondition(),
-    "camera_viewpoint": SceneCondition(camera_offset_m=(0.10, -0.05, 0.06)),
-    "lighting": SceneCondition(light_intensity=0.55, light_azimuth_deg=-45.0),
-    "table_texture": SceneCondition(table_texture="green"),
-    "distractors": SceneCondition(distractors=4),
-    "novel_object": SceneCondition(anchor_scale=(1.2, 0.9, 0.8)),
-}
-
-
-def get_condition(name: str) -> SceneCondition:
-    try:
-        return CONDITIONS[name]
-    except KeyError:
-        known = ", ".join(CONDITIONS)
-        raise HumanEgoError(f"unknown condition {name!r}: expected one of {known}") from None
 
 
 def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[float, float]:
@@ -86,12 +69,12 @@ class Agent(Protocol):
 
 
 class OracleAgent:
+    """The task's scripted oracle, fresh per episode."""
+
     needs_frontend = False
 
-    def __init__(self) -> None:
-        self.oracle = ServeBreadOracle()
-
     def reset(self, env: RobotEnv) -> None:
+        self.oracle = env.task.make_oracle()
         self.oracle.reset(env)
 
     def plan(self, obs: RobotObservation, inputs: FrontendOutput | None) -> Chunk:
@@ -186,7 +169,8 @@ class EvaluationSummary:
     failures: dict[str, int]
 
     @classmethod
-    def of(cls, trials: list[TrialResult]) -> EvaluationSummary:
+    def of(cls, trials: list[TrialResult], failure_modes: tuple[str, ...]) -> EvaluationSummary:
+        """`failure_modes`: the task's (`SimTask.failure_modes`), each counted, zeros included."""
         k = sum(t.success for t in trials)
         counts = Counter(t.failure_mode for t in trials if not t.success)
         return cls(
@@ -194,7 +178,7 @@ class EvaluationSummary:
             successes=k,
             success_rate=k / len(trials) if trials else 0.0,
             ci=wilson_interval(k, len(trials)),
-            failures={mode: counts.get(mode, 0) for mode in FAILURE_MODES},
+            failures={mode: counts.get(mode, 0) for mode in failure_modes},
         )
 
 
@@ -325,10 +309,24 @@ def run_trial(
     )
 
 
+def evaluation_task(params: EvalParams) -> SimTask:
+    """The simulated task an evaluation runs; one error line for an unknown condition, a task
+    without a simulation or a condition the task does not support."""
+    get_condition(params.condition)
+    task = get_task(params.task)
+    task.check_condition(params.condition)
+    return task
+
+
+def make_env(params: EvalParams) -> RobotEnv:
+    """The environment of an evaluation's task under its condition."""
+    return RobotEnv(evaluation_task(params), get_condition(params.condition), params=params.env)
+
+
 def _run_seeds(
     spec: AgentSpec, seeds: list[int], out_dir: Path, params: EvalParams
 ) -> list[TrialResult]:
-    env = RobotEnv(params.task, get_condition(params.condition), params=params.env)
+    env = make_env(params)
     agent = spec.make(params.torch_threads)
     try:
         return [run_trial(env, agent, seed, out_dir, params) for seed in seeds]
@@ -360,10 +358,10 @@ def run_evaluation(
     on_trial: Callable[[TrialResult], None] | None = None,
 ) -> EvaluationSummary:
     """All trials of one evaluation; `workers` > 1 spreads seeds over processes."""
-    get_condition(params.condition)  # fail early on a bad name
+    task = evaluation_task(params)  # fail early on a bad name
     results: list[TrialResult] = []
     if params.workers == 1:
-        env = RobotEnv(params.task, get_condition(params.condition), params=params.env)
+        env = make_env(params)
         try:
             with _callers_torch_threads(spec):
                 agent = spec.make(params.torch_threads)
@@ -382,4 +380,4 @@ def run_evaluation(
                     results.append(result)
                     if on_trial:
                         on_trial(result)
-    return EvaluationSummary.of(sorted(results, key=lambda t: t.seed))
+    return EvaluationSummary.of(sorted(results, key=lambda t: t.seed), task.failure_modes)

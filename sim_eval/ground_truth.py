@@ -128,12 +128,18 @@ class GroundTruthImages:
 def render_ground_truth(recording: Path, frame_indices: Sequence[int]) -> GroundTruthImages:
     """Segmentation and human-free RGB of chosen frames, from ground truth alone."""
     from sim_eval.head_camera import HeadCameraRenderer
+    from sim_eval.tasks import get_task
 
     gt = read_ground_truth(recording)
     render = gt.scene["render"]
     calibration_json = (Path(recording) / "device_calibration.json").read_text()
     renderer = HeadCameraRenderer(
-        gt.layout, calibration_json, render["width"], render["render_size"], render["fovy_deg"]
+        get_task(gt.layout.task),
+        gt.layout,
+        calibration_json,
+        render["width"],
+        render["render_size"],
+        render["fovy_deg"],
     )
     names = [o.name for o in gt.layout.objects]
     T_rgb = gt.array("T_world_rgb")

@@ -8,12 +8,17 @@ hidden (geom group 2 switched off).
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import mujoco
 import numpy as np
 
 from sim_eval.fisheye import R_RGB_MJCAM, fisheye_warp
 from sim_eval.human import add_hand_bodies, pose_hand_bodies
 from sim_eval.scenes import SceneLayout, build_scene_spec
+
+if TYPE_CHECKING:
+    from sim_eval.task import SimTask
 
 # Segmentation ids in ground-truth renders: background (table, floor, ...), the two humans'
 # hands and arms, then the task objects in layout order.
@@ -37,13 +42,14 @@ class HeadCameraRenderer:
 
     def __init__(
         self,
+        task: SimTask,
         layout: SceneLayout,
         calibration_json: str,
         width: int,
         render_size: int,
         fovy_deg: float,
     ) -> None:
-        spec = build_scene_spec(layout, offscreen_size=max(render_size, 64))
+        spec = build_scene_spec(layout, task.add_objects, offscreen_size=max(render_size, 64))
         for side, group in HAND_GEOM_GROUPS.items():
             add_hand_bodies(spec, side, group=group)
         head = spec.worldbody.add_body(name="head", mocap=True)

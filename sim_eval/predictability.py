@@ -1,16 +1,16 @@
 """How well any single-frame policy can foresee the synthetic demonstrator's next chunk.
 
-The Serve Bread script (sim_eval/demonstration.py) draws dwell times, via points, the hover
-point, the lift height and the place point at random. One frame does not show the draws the
-motion has not expressed yet, so the next 50 frames are uncertain given it, and the chunk
-position error of the offline metrics (tasks/policy/metrics.py) has a floor that no model
-reaches under. This module estimates it for one synthetic episode.
+A task's human script (`SimTask.script`, e.g. sim_eval/tasks/serve_bread.py) draws dwell
+times, via points, the hover point, the lift height and the place point at random. One frame
+does not show the draws the motion has not expressed yet, so the next 50 frames are uncertain
+given it, and the chunk position error of the offline metrics (tasks/policy/metrics.py) has
+a floor that no model reaches under. This module estimates it for one synthetic episode.
 
 The estimate is a kernel one. Rescript the episode many times with the same scene and the
 same head motion (the frame shows the head's view), every draw that leaves the head alone
 fresh. At a frame of the real episode, take the sample frames whose state, as one frame shows
 it, lies within a radius of the frame's. The state is the pinch position, its rotation, the
-hand's opening and the croissant's position. Their next `horizon` frames, moved to start at
+hand's opening and the held object's position. Their next `horizon` frames, moved to start at
 the frame's pinch position, sample p(chunk | state). A least-squares fit linear in the state
 offset takes out how the chunk changes across the kernel, and the residuals give two floors:
 
@@ -34,8 +34,9 @@ import numpy as np
 from pydantic import BaseModel, Field
 from scipy.spatial import cKDTree
 
-from sim_eval.demonstration import Demonstration, DemoParams, script_demonstration
-from sim_eval.scenes import SceneCondition, SceneLayout, sample_layout
+from sim_eval.demonstration import Demonstration, DemoParams
+from sim_eval.scenes import SceneCondition, SceneLayout
+from sim_eval.tasks import get_task
 
 
 class FloorParams(BaseModel):
@@ -44,7 +45,7 @@ class FloorParams(BaseModel):
     # more of the chunks' change across the kernel as spread: on the frames both covered, of
     # one episode, 0.75 gave a 17% lower floor than 3.0 (3000 demonstrations).
     radii: tuple[float, ...] = (0.75, 3.0)
-    # One unit of the radius: 1 cm of pinch or croissant position, 0.05 of opening, 0.1 in
+    # One unit of the radius: 1 cm of pinch or held-object position, 0.05 of opening, 0.1 in
     # the rotation matrix's first two columns (about 6 degrees).
     position_scale_m: float = Field(0.01, gt=0.0)
     opening_scale: float = Field(0.05, gt=0.0)
@@ -110,11 +111,11 @@ def _track(demo: Demonstration, fps: float, p: FloorParams) -> tuple[np.ndarray,
     """(N, 3) pinch positions and (N, 13) scaled single-frame states at the frame times."""
     t = _frame_times(demo, fps)
     T, opening = demo.pinch_pose(t)
-    croissant = demo.object_poses(t)["croissant"][:, :3, 3]
+    held = demo.object_poses(t)[demo.held_object][:, :3, 3]
     state = np.concatenate(
         [
             T[:, :3, 3] / p.position_scale_m,
-            croissant / p.position_scale_m,
+            held / p.position_scale_m,
             opening[:, None] / p.opening_scale,
             T[:, :3, :2].reshape(len(t), 6) / p.rotation_scale,
         ],
@@ -141,7 +142,7 @@ def _rescript(
     """The demonstration the draws script, or None where it moves the head otherwise than
     `head` (the real episode's head track at its frame times) over the frames both have."""
     try:
-        sample = script_demonstration(layout, draws, demo_params)  # type: ignore[arg-type]
+        sample = get_task(layout.task).script(layout, draws, demo_params)  # type: ignore[arg-type]
     except _ReplayDivergedError:
         return None
     t = _frame_times(sample, fps)[: len(head)]
@@ -188,9 +189,10 @@ def chunk_floor(
     p = params or FloorParams()
     frames = np.asarray(frames, dtype=np.int64)
     episode_rng = np.random.default_rng(seed)
-    layout = sample_layout(task, episode_rng, condition)
+    sim = get_task(task)
+    layout = sim.sample_layout(episode_rng, condition)
     recording = _ReplayedDraws(episode_rng)
-    demo = script_demonstration(layout, recording, demo_params)  # type: ignore[arg-type]
+    demo = sim.script(layout, recording, demo_params)  # type: ignore[arg-type]
     head = demo.T_world_rgb(_frame_times(demo, fps))
     hidden = _hidden_draws(layout, recording.log, head, fps, demo_params, rng)
     _, state = _track(demo, fps, p)

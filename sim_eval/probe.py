@@ -1,12 +1,12 @@
 """Open-loop probe: what a trained policy predicts along a rollout whose truth is known.
 
-The scripted oracle drives the robot through a Serve Bread trial; every `plan_every` cycles
-the trained policy plans from the same frontend inputs as in a real trial, but its chunk is
-not executed. Each row pairs the policy's beliefs with the ground truth: the gripper's distance
-to the bread, whether the oracle has closed, the predicted grasp value at every chunk step and
-the planned motion at the controller's look-ahead step. `grasp_rule_fires` answers the
-question a closed-loop failure raises: how far from the bread would the any-over-horizon grasp
-rule (sim_eval/controller.py) close, for a given horizon?
+The task's scripted oracle drives the robot through a trial; every `plan_every` cycles the
+trained policy plans from the same frontend inputs as in a real trial, but its chunk is not
+executed. Each row pairs the policy's beliefs with the ground truth: the gripper's distance
+to the anchor (the bread), whether the oracle has closed, the predicted grasp value at every
+chunk step and the planned motion at the controller's look-ahead step. `grasp_rule_fires`
+answers the question a closed-loop failure raises: how far from the anchor would the
+any-over-horizon grasp rule (sim_eval/controller.py) close, for a given horizon?
 
 `humanego probe --run ID --seed N` writes the rows as CSV and a plot next to the run.
 """
@@ -23,15 +23,8 @@ import numpy as np
 from schemas.constants import HANDS
 from schemas.geometry import invert_T
 from sim_eval.controller import ChunkController
-from sim_eval.env import RobotCommand, RobotEnv
-from sim_eval.evaluate import (
-    EvalParams,
-    TrainedAgent,
-    frontend_step,
-    get_condition,
-    start_frontend,
-)
-from sim_eval.oracle import GRASP_CLOSED, PHASES, ServeBreadOracle
+from sim_eval.env import RobotCommand
+from sim_eval.evaluate import EvalParams, TrainedAgent, frontend_step, make_env, start_frontend
 from sim_eval.success import Outcome
 
 if TYPE_CHECKING:  # torch loads only when a trained policy runs
@@ -43,9 +36,10 @@ STEPS_SHOWN = (0, 10, 25, 49)  # chunk steps the CSV and the plot show
 @dataclass(frozen=True)
 class ProbeRow:
     time_s: float
-    phase: str  # the oracle's phase (sim_eval/oracle.py PHASES)
-    bread_distance_m: float  # true bread centre to the driven arm's end effector
+    phase: str  # the oracle's step (`Oracle.phase`)
+    bread_distance_m: float  # true anchor centre to the driven arm's end effector
     oracle_closed: bool
+    oracle_closing: bool  # the oracle's plan holds the gripper closed (`Oracle.closing`)
     grasp: np.ndarray  # (K,) the policy's grasp value per chunk step, driven arm
     planned_motion_m: np.ndarray  # (3,) REF: chunk step `look_ahead` minus the current EE
 
@@ -55,11 +49,11 @@ def probe_policy(
 ) -> tuple[list[ProbeRow], Outcome]:
     """One oracle-driven trial with the policy planning alongside every `plan_every` cycles."""
     params = params or EvalParams()
-    env = RobotEnv(params.task, get_condition(params.condition), params=params.env)
+    env = make_env(params)
     try:
         env.segmentation = True
         obs = env.reset(seed)
-        oracle = ServeBreadOracle()
+        oracle = env.task.make_oracle()
         oracle.reset(env)
         arm = HANDS.index(env.task_spec.arms[0])
         controller = ChunkController(params.controller)
@@ -80,9 +74,10 @@ def probe_policy(
                 rows.append(
                     ProbeRow(
                         time_s=obs.time_s,
-                        phase=PHASES[oracle.phase],
+                        phase=oracle.phase,
                         bread_distance_m=float(np.linalg.norm(T_cam_bread[:3, 3] - ee)),
                         oracle_closed=bool(obs.gripper_closed[arm]),
+                        oracle_closing=oracle.closing,
                         grasp=np.asarray(chunk.grasp)[:, arm].copy(),
                         planned_motion_m=np.asarray(chunk.positions)[
                             params.controller.look_ahead, arm
@@ -102,7 +97,7 @@ def grasp_rule_fires(rows: list[ProbeRow], horizon: int, threshold: float) -> Pr
     """The first row, before the oracle closes, where the any-over-horizon rule reading chunk
     steps 0 .. horizon - 1 would close (None: it would not close before the oracle does)."""
     for row in rows:
-        if row.oracle_closed or row.phase in GRASP_CLOSED:
+        if row.oracle_closed or row.oracle_closing:
             return None
         if np.any(row.grasp[:horizon] > threshold):
             return row

@@ -8,7 +8,8 @@ synthetic human demonstrations render) and attaches, with `MjSpec.attach_body`:
   intrinsics. The asset's camera `fovy` (87°) is the D405's *horizontal* field of view; MuJoCo
   reads `fovy` as vertical, so it is converted for the image aspect (`vertical_fov_deg`);
 - contact settings that hold a grasp (DESIGN.md 10): finger friction 2, condim 4, impratio 10,
-  elliptic cones, and a box proxy for the croissant's ellipsoids.
+  elliptic cones, and the task's grasp proxies (`SimTask.add_grasp_proxies`: for Serve Bread
+  a box for the croissant's ellipsoids).
 
 End-effector frame (paper eq. ee_position / ee_orientation, the frame policy actions use):
 x = jaw opening axis, y = forward (wrist -> fingers), z = x × y, origin between the finger
@@ -26,6 +27,7 @@ import importlib.util
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import mujoco
 import numpy as np
@@ -35,6 +37,9 @@ from schemas.constants import HANDS, POLICY_IMAGE_HEIGHT, POLICY_IMAGE_WIDTH
 from schemas.errors import HumanEgoError
 from schemas.geometry import invert_T, make_T, matrix_to_quat_xyzw
 from sim_eval.scenes import SceneLayout, build_scene_spec, object_geom_ids
+
+if TYPE_CHECKING:
+    from sim_eval.task import SimTask
 
 ARM_JOINTS = 6
 GRIPPER_MAX_M = 0.044  # carriage travel of one finger (asset joint range)
@@ -146,27 +151,6 @@ def _quat_wxyz(R: np.ndarray) -> list[float]:
     return [w, x, y, z]
 
 
-def _add_croissant_proxy(spec: mujoco.MjSpec, layout: SceneLayout) -> None:
-    """Box proxy for the croissant's ellipsoids (they roll out of a parallel grasp)."""
-    obj = next((o for o in layout.objects if o.name == "croissant"), None)
-    if obj is None:
-        return
-    body = spec.body("croissant")
-    for geom in body.geoms:
-        geom.contype, geom.conaffinity = 0, 0
-    length, width, height = obj.size_m
-    body.add_geom(
-        name="croissant_proxy",
-        type=mujoco.mjtGeom.mjGEOM_BOX,
-        size=[0.34 * length, 0.42 * width, 0.5 * height],
-        group=3,
-        mass=0.0,
-        friction=[1.0, 0.01, 0.001],
-        condim=4,
-        rgba=[0, 0, 0, 0],
-    )
-
-
 def _attach_arms(spec: mujoco.MjSpec, layout: SceneLayout, params: RobotSceneParams) -> None:
     root = arm_assets_dir()
     cx = layout.table_center_xy[0]
@@ -238,15 +222,17 @@ def _quat_matrix(q_wxyz: np.ndarray) -> np.ndarray:
     return R.reshape(3, 3)
 
 
-def build_robot_model(layout: SceneLayout, params: RobotSceneParams | None = None) -> RobotModel:
+def build_robot_model(
+    task: SimTask, layout: SceneLayout, params: RobotSceneParams | None = None
+) -> RobotModel:
     """Compile the task scene with both arms, the static camera and grasp-holding contacts."""
     p = params or RobotSceneParams()
-    spec = build_scene_spec(layout, offscreen_size=max(p.width, p.height, 64))
+    spec = build_scene_spec(layout, task.add_objects, offscreen_size=max(p.width, p.height, 64))
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
     spec.option.impratio = p.impratio
     spec.option.timestep = p.timestep_s
-    _add_croissant_proxy(spec, layout)
+    task.add_grasp_proxies(spec, layout)
     _attach_arms(spec, layout, p)
 
     hfov = p.d405_hfov_deg or _asset_hfov_deg()

@@ -1,8 +1,8 @@
 """Synthetic human demonstrations as frames-recording uploads (DESIGN.md 4.1, 10).
 
-One episode: sample a task scene (sim_eval/scenes.py) and a scripted demonstration
-(sim_eval/demonstration.py), render the head camera's Aria fisheye frames, write the MPS outputs
-through the shared MPS writers (tasks/recordings/mps_format.py) with the noise model
+One episode: sample a task's scene and its scripted demonstration (`SimTask.sample_layout` and
+`SimTask.script`, sim_eval/tasks/), render the head camera's Aria fisheye frames, write the MPS
+outputs through the shared MPS writers (tasks/recordings/mps_format.py) with the noise model
 (sim_eval/noise.py), and the ground truth (sim_eval/ground_truth.py). Everything follows from
 the seed, so one seed gives identical files.
 """
@@ -27,13 +27,13 @@ from pydantic import BaseModel
 from schemas.constants import NUM_HAND_LANDMARKS, PALM_CENTER
 from schemas.errors import HumanEgoError
 from schemas.geometry import invert_T, transform_points
-from schemas.task_specs import get_task_spec
-from sim_eval.demonstration import PAPER_MODE, Demonstration, DemoParams, script_demonstration
+from sim_eval.demonstration import PAPER_MODE, Demonstration, DemoParams
 from sim_eval.fisheye import DEFAULT_CALIBRATION_JSON, T_device_rgb, rgb_calibration
 from sim_eval.ground_truth import write_ground_truth
 from sim_eval.head_camera import HeadCameraRenderer, segment_ids
 from sim_eval.noise import NoiseParams, drift_transforms, hand_tracking_noise
-from sim_eval.scenes import SceneCondition, sample_layout
+from sim_eval.scenes import SceneCondition
+from sim_eval.tasks import get_task
 from tasks.recordings import frames as frames_format
 from tasks.recordings import mps_format
 
@@ -169,10 +169,10 @@ def generate_episode(
 ) -> Path:
     """Write one complete frames-recording upload into `out_dir` (created; must not exist)."""
     p = params or SynthParams()
-    spec = get_task_spec(task)
+    sim = get_task(task)
     rng = np.random.default_rng(seed)
-    layout = sample_layout(task, rng, p.condition)
-    demo = script_demonstration(layout, rng, p.demo)
+    layout = sim.sample_layout(rng, p.condition)
+    demo = sim.script(layout, rng, p.demo)
     calibration_json = DEFAULT_CALIBRATION_JSON.read_text()
     camera = rgb_calibration(calibration_json, p.width)
     T_dev_rgb = T_device_rgb(calibration_json)
@@ -268,7 +268,7 @@ def generate_episode(
     mps_format.write_hand_summary(mps / mps_format.HAND_SUMMARY_JSON, confidence)
 
     def make_renderer() -> HeadCameraRenderer:
-        return HeadCameraRenderer(layout, calibration_json, p.width, p.render_size, p.fovy_deg)
+        return HeadCameraRenderer(sim, layout, calibration_json, p.width, p.render_size, p.fovy_deg)
 
     images = _render_frames(make_renderer, T_world_rgb, hands, objects, progress)
     written = frames_format.write_rgb_video(out_dir, images, p.fps, crf=p.crf, preset=p.preset)
@@ -278,7 +278,7 @@ def generate_episode(
     scene = {
         "task": task,
         "seed": seed,
-        "anchor": spec.anchor,
+        "anchor": sim.spec.anchor,
         "layout": layout.model_dump(mode="json"),
         "segment_ids": segment_ids(layout),
         "render": {"width": p.width, "render_size": p.render_size, "fovy_deg": p.fovy_deg},
@@ -321,7 +321,7 @@ def generate_uploads(
 
     `out_dir` is the inbox root. Existing uploads of the same name are refused.
     """
-    get_task_spec(task)
+    get_task(task)
     p = params or SynthParams()
     if clean:
         p = p.model_copy(update={"noise": NoiseParams.clean()})

@@ -31,18 +31,20 @@ from sim_eval.robot import (
     build_robot_model,
     vertical_fov_deg,
 )
-from sim_eval.scenes import sample_layout
-from sim_eval.success import ContactSnapshot, ServeBreadCheck
+from sim_eval.tasks import get_task
+from sim_eval.tasks.serve_bread import ContactSnapshot, ServeBreadCheck
+
+SERVE = get_task("serve_bread")
 
 
 @pytest.fixture(scope="module")
 def robot():
-    return build_robot_model(sample_layout("serve_bread", np.random.default_rng(3)))
+    return build_robot_model(SERVE, SERVE.sample_layout(np.random.default_rng(3)))
 
 
 @pytest.fixture(scope="module")
 def env_obs():
-    env = RobotEnv("serve_bread")
+    env = RobotEnv(SERVE)
     obs = env.reset(5)
     yield env, obs
     env.close()
@@ -444,11 +446,11 @@ def test_oracle_serves_the_bread_through_the_controller(tmp_path):
 
 
 def test_each_condition_changes_one_factor_of_the_nominal_scene():
-    from sim_eval.evaluate import CONDITIONS
+    from sim_eval.scenes import CONDITIONS
 
     def build(name):
-        layout = sample_layout("serve_bread", np.random.default_rng(1), CONDITIONS[name])
-        return layout, build_robot_model(layout)
+        layout = SERVE.sample_layout(np.random.default_rng(1), CONDITIONS[name])
+        return layout, build_robot_model(SERVE, layout)
 
     nominal_layout, nominal = build("nominal")
     camera_layout, camera = build("camera_viewpoint")

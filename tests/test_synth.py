@@ -28,14 +28,14 @@ from sim_eval.demonstration import (
     HandParams,
     TimelineParams,
     _min_jerk,
-    script_demonstration,
 )
 from sim_eval.env import EnvParams
 from sim_eval.fisheye import DEFAULT_CALIBRATION_JSON, T_device_rgb, fisheye_warp, rgb_calibration
 from sim_eval.ground_truth import read_ground_truth, render_ground_truth
 from sim_eval.human import SKELETON_BONES, hand_landmarks_local, landmarks_world
-from sim_eval.scenes import TABLE_SIZE_XY, TABLE_THICKNESS, SceneCondition, sample_layout
+from sim_eval.scenes import TABLE_SIZE_XY, TABLE_THICKNESS, SceneCondition
 from sim_eval.synth import SynthParams, _episode_seed, _in_view, generate_uploads
+from sim_eval.tasks import get_task
 from tasks.ingest import is_complete, uploads_in
 from tasks.objects import select_sweep_frames
 from tasks.phases import detect_phases
@@ -43,6 +43,8 @@ from tasks.recordings import open_recording
 from tasks.recordings.validate import validate_recording
 from tasks.retarget import RetargetParams, grasp_from_landmarks
 from tests.fixtures.synthetic import FAST_PARAMS
+
+SERVE = get_task("serve_bread")
 
 DILATE = np.ones((5, 5), np.uint8)  # 2 px of tolerance around a mask
 
@@ -157,8 +159,8 @@ def test_hand_free_render_shows_the_scene_without_the_human(synthetic_upload: Pa
 def test_croissant_moves_only_while_pinched_and_ends_on_plate() -> None:
     for seed in range(12):
         rng = np.random.default_rng(seed)
-        layout = sample_layout("serve_bread", rng)
-        demo = script_demonstration(layout, rng)
+        layout = SERVE.sample_layout(rng)
+        demo = SERVE.script(layout, rng)
         t = np.arange(0.0, demo.duration_s, 1 / 30)
         poses = demo.object_poses(t)
         croissant, plate = poses["croissant"], poses["plate"]
@@ -178,7 +180,7 @@ def test_croissant_moves_only_while_pinched_and_ends_on_plate() -> None:
 def test_layout_follows_serve_bread_randomisation() -> None:
     gaps, depth_diffs = [], []
     for seed in range(40):
-        layout = sample_layout("serve_bread", np.random.default_rng(seed))
+        layout = SERVE.sample_layout(np.random.default_rng(seed))
         croissant, plate = layout.object("croissant").T, layout.object("plate").T
         assert croissant[0, 3] > plate[0, 3]  # plate left, bread right
         depth_diffs.append(abs(croissant[1, 3] - plate[1, 3]))
@@ -187,8 +189,7 @@ def test_layout_follows_serve_bread_randomisation() -> None:
     assert min(depth_diffs) >= 0.03  # never colinear
     assert max(gaps) - min(gaps) > 0.3  # the 0-50 cm range is used
     heights = {
-        round(sample_layout("serve_bread", np.random.default_rng(s)).table_height_m, 3)
-        for s in range(5)
+        round(SERVE.sample_layout(np.random.default_rng(s)).table_height_m, 3) for s in range(5)
     }
     assert len(heights) == 5
 
@@ -217,7 +218,7 @@ def test_different_seeds_give_different_scenes_and_motions() -> None:
     demos = []
     for seed in (1, 2):
         rng = np.random.default_rng(seed)
-        demos.append(script_demonstration(sample_layout("serve_bread", rng), rng))
+        demos.append(SERVE.script(SERVE.sample_layout(rng), rng))
     a, b = demos
     assert a.layout != b.layout
     t = np.linspace(0.0, min(a.duration_s, b.duration_s), 50)
@@ -412,8 +413,8 @@ def test_frames_are_stored_rotated_as_aria_stores_them(synthetic_upload: Path) -
 def test_hand_never_passes_through_the_table_top() -> None:
     for seed in range(10):
         rng = np.random.default_rng(seed)
-        layout = sample_layout("serve_bread", rng)
-        demo = script_demonstration(layout, rng)
+        layout = SERVE.sample_layout(rng)
+        demo = SERVE.script(layout, rng)
         t = np.arange(0.0, demo.duration_s, 1 / 30)
         lm = demo.hand(t)[0][(t > demo.phase_bounds[-2][1])]  # manipulation and hold
         height = lm[..., 2] - layout.table_height_m
@@ -437,7 +438,7 @@ def _sweep_baseline_m(episode_seed: int) -> float:
     phase detection on the true head and in-view palm picks the first manipulation frame, as
     the pipeline does on the decoded recording, then the stage's own window rule applies."""
     rng = np.random.default_rng(episode_seed)
-    demo = script_demonstration(sample_layout("serve_bread", rng), rng)
+    demo = SERVE.script(SERVE.sample_layout(rng), rng)
     fps = SynthParams().fps
     t_s = np.arange(demo.num_frames(fps)) / fps
     t_ns = np.round(t_s * 1e9).astype(np.int64)
@@ -490,7 +491,7 @@ def test_the_resting_hand_retargets_to_an_open_gripper() -> None:
     retarget = RetargetParams()
     for seed in range(5):
         rng = np.random.default_rng(seed)
-        demo = script_demonstration(sample_layout("serve_bread", rng), rng)
+        demo = SERVE.script(SERVE.sample_layout(rng), rng)
         keys = demo.hand_keys
         rest = np.r_[np.linspace(keys[0].t, keys[1].t, 10), np.linspace(keys[-2].t, keys[-1].t, 10)]
         g = grasp_from_landmarks(demo.hand(rest)[0], retarget.d_min_m, retarget.d_max_m)
@@ -510,8 +511,8 @@ def test_the_hand_hovers_over_the_robots_start_region_before_the_descent() -> No
     offsets, heights, yaws, along = [], [], [], []
     for seed in range(40):
         rng = np.random.default_rng(seed)
-        layout = sample_layout("serve_bread", rng)
-        keys = script_demonstration(layout, rng).hand_keys
+        layout = SERVE.sample_layout(rng)
+        keys = SERVE.script(layout, rng).hand_keys
         pre, grasp = keys[3].T_world_pinch, keys[4].T_world_pinch
         croissant = layout.object("croissant").T
         along.append((grasp[:3, 3] - croissant[:3, 3]) @ croissant[:3, 0])

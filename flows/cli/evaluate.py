@@ -36,7 +36,7 @@ def evaluate_command(
     from flows.evaluate import evaluate
     from flows.service.local_server import use_server
     from schemas.overrides import apply_overrides
-    from sim_eval.evaluate import EvalParams, get_condition
+    from sim_eval.evaluate import EvalParams, evaluation_task
 
     if policy not in ("trained", "oracle"):
         raise typer.BadParameter("expected trained or oracle", param_hint="--policy")
@@ -45,7 +45,7 @@ def evaluate_command(
     params = apply_overrides(
         EvalParams(task=task, **{k: v for k, v in shorthands.items() if v is not None}), overrides
     )
-    get_condition(params.condition)
+    evaluation_task(params)
     if policy == "trained":  # a bad run id fails here, before Prefect starts
         from storage.training_runs import training_run
 
