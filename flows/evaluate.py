@@ -1,6 +1,7 @@
 """The evaluate flow: a trained run (or the scripted oracle) -> N simulated trials of a robot task
 under one condition -> one evaluation in the registry (DESIGN.md 1, 4.6; paper section 4.3),
-published with the leaderboard of every evaluated run.
+published with a plot of the run's success per condition and the leaderboard of every
+evaluated run.
 
 The work is `sim_eval.evaluate.run_evaluation`; its tasks are its own steps (the rule:
 tasks/pipeline.py). Every parameter of the trials is one model, `EvalParams`, which the CLI's
@@ -12,7 +13,7 @@ from __future__ import annotations
 from typing import Literal
 
 from prefect import flow, get_run_logger, task
-from prefect.artifacts import create_table_artifact
+from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from prefect.cache_policies import NO_CACHE
 from tqdm import tqdm
 
@@ -23,7 +24,7 @@ from storage.registry import Registry
 from storage.registry.models import BestRun, Evaluation
 from storage.settings import get_settings
 from storage.training_runs import training_run
-from tasks.artifacts import artifact_key, evaluation_rows, leaderboard_rows
+from tasks.artifacts import artifact_key, evaluation_markdown, evaluation_rows, leaderboard_rows
 
 ORACLE_RUN_ID = "oracle"
 PolicyKind = Literal["trained", "oracle"]
@@ -95,6 +96,12 @@ def publish_evaluation_task(evaluation_id: str) -> None:
         key=artifact_key("evaluation", row.task),
         table=evaluation_rows([row]),
         description=f"simulated evaluation of {row.run_id} ({row.condition})",
+    )
+    of_run = [e for e in everything if e.run_id == row.run_id]
+    create_markdown_artifact(
+        key=artifact_key("evaluations", row.run_id),
+        markdown=evaluation_markdown(row.run_id, of_run),
+        description=f"success per condition of {row.run_id}",
     )
     publish_leaderboard(everything, best)
 

@@ -6,12 +6,11 @@ Pure builders (no Prefect here): each flow's last task publishes what they retur
 
 from __future__ import annotations
 
-import base64
-import math
 import re
 from typing import TYPE_CHECKING
 
 from storage.registry.models import BestRun, Evaluation, TrainingRun
+from tasks.plots import data_uri, is_number, success_png, training_curves_png
 
 if TYPE_CHECKING:  # the builders read these; importing them would import every stage
     from tasks.ingest import IngestSummary
@@ -53,44 +52,6 @@ def dataset_markdown(summary: PreprocessSummary) -> str:
     return "\n".join(lines)
 
 
-def curve_svg(rows: list[dict], width: int = 480, height: int = 200) -> str:
-    """A line plot of every numeric column of `rows` against `step`, each scaled to its range."""
-    steps = [float(r["step"]) for r in rows]
-    names = sorted({k for r in rows for k, v in r.items() if k != "step" and _is_number(v)})
-    x0, x1 = min(steps), max(steps)
-    lines, legend = [], []
-    for i, name in enumerate(names):
-        colour = _COLOURS[i % len(_COLOURS)]
-        values = [float(r.get(name, float("nan"))) for r in rows]
-        finite = [v for v in values if math.isfinite(v)]
-        if not finite:
-            continue
-        lo, hi = min(finite), max(finite)
-        points = " ".join(
-            f"{10 + (width - 20) * (s - x0) / ((x1 - x0) or 1):.1f},"
-            f"{height - 10 - (height - 20) * (v - lo) / ((hi - lo) or 1):.1f}"
-            for s, v in zip(steps, values, strict=True)
-            if math.isfinite(v)
-        )
-        lines.append(
-            f'<polyline fill="none" stroke="{colour}" stroke-width="2" points="{points}"/>'
-        )
-        legend.append(f'<span style="color:{colour}">&#9632; {name} ({lo:.3g}-{hi:.3g})</span>')
-    svg = (
-        f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}">'
-        f'<rect width="100%" height="100%" fill="white" stroke="#ccc"/>{"".join(lines)}</svg>'
-    )
-    data = base64.b64encode(svg.encode()).decode()
-    return f"![training curves](data:image/svg+xml;base64,{data})\n\n" + " ".join(legend)
-
-
-_COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2")
-
-
-def _is_number(value: object) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool)
-
-
 def training_markdown(run: TrainingRun) -> str:
     rows = [r for r in run.metrics if "step" in r]
     lines = [
@@ -104,11 +65,38 @@ def training_markdown(run: TrainingRun) -> str:
         return "\n".join([*lines, "No checkpoint yet."])
     columns = [
         "step",
-        *sorted({k for r in rows for k, v in r.items() if k != "step" and _is_number(v)}),
+        *sorted({k for r in rows for k, v in r.items() if k != "step" and is_number(v)}),
     ]
-    lines += [curve_svg(rows), "", "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
-    lines += ["| " + " | ".join(_cell(r.get(c)) for c in columns) + " |" for r in rows]
+    curves = data_uri(training_curves_png(rows))
+    lines += [
+        f"![training curves]({curves})",
+        "",
+        *_table([{c: r.get(c) for c in columns} for r in rows]),
+    ]
     return "\n".join(lines)
+
+
+def evaluation_markdown(run_id: str, of_run: list[Evaluation]) -> str:
+    """The run's success per condition (the newest evaluation of each), plotted and tabled."""
+    latest = latest_per_condition(of_run)
+    return "\n".join([
+        f"# Evaluations of `{run_id}`", "",
+        f"![success per condition]({data_uri(success_png(latest))})", "",
+        *_table(evaluation_rows(latest)),
+    ])  # fmt: skip
+
+
+def latest_per_condition(evaluations: list[Evaluation]) -> list[Evaluation]:
+    """The newest of each (task, condition) of `evaluations` (oldest first), nominal first."""
+    latest = {(e.task, e.condition): e for e in evaluations}
+    return sorted(latest.values(), key=lambda e: (e.task, e.condition != "nominal", e.condition))
+
+
+def _table(rows: list[dict]) -> list[str]:
+    """Markdown table lines of `rows` (the first row's keys are the columns)."""
+    columns = list(rows[0])
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    return lines + ["| " + " | ".join(_cell(r.get(c)) for c in columns) + " |" for r in rows]
 
 
 def _cell(value: object) -> str:

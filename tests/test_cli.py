@@ -35,7 +35,7 @@ from tasks.retarget import RetargetParams
 from tests.fixtures.registry import register_frames_recording
 
 HUMANEGO = str(Path(sys.executable).parent / "humanego")
-HEAVY = ("prefect", "torch", "mujoco", "open3d", "cv2")
+HEAVY = ("prefect", "torch", "mujoco", "open3d", "cv2", "matplotlib")
 
 
 def test_help_and_list_commands_import_no_heavy_library(data_settings: Settings) -> None:

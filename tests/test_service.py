@@ -38,6 +38,7 @@ from storage.datasets import registered_datasets
 from storage.evaluations import evaluations
 from storage.registry import RecordingRow, Registry
 from tasks.ingest import Upload
+from tests.fixtures.browser import chromium
 
 ROOT = Path(__file__).parents[1]
 TINY_TRAINING = [  # a policy in seconds: the service is under test here, not the model
@@ -388,36 +389,18 @@ def finished_run(api: str, inbox: str) -> dict | None:
 
 
 FINAL_STATES = ("COMPLETED", "FAILED", "CRASHED", "CANCELLED")
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
 
 
 @pytest.mark.slow
 def test_the_dashboard_lists_deployments_and_runs_one_started_from_its_form(
     service: Service, tmp_path: Path
 ) -> None:
-    sync_api = pytest.importorskip("playwright.sync_api")
-    if not CHROMIUM.exists():
-        pytest.skip("Debian's chromium is not installed (scripts/setup.sh installs it)")
     empty_inbox = tmp_path / "empty_inbox"
     empty_inbox.mkdir()
-    sync_api.expect.set_options(timeout=120_000)  # the UI loads slowly on two busy cores
-    service.start()
-    ui = f"http://127.0.0.1:{service.port}"
-    with sync_api.sync_playwright() as p:
-        browser = p.chromium.launch_persistent_context(
-            str(tmp_path / "chromium-profile"),
-            executable_path=str(CHROMIUM),
-            args=CHROMIUM_ARGS,
-            headless=True,
-        )
+    with chromium(tmp_path / "chromium-profile") as (sync_api, browser):
+        sync_api.expect.set_options(timeout=120_000)  # the UI loads slowly on two busy cores
+        service.start()
+        ui = f"http://127.0.0.1:{service.port}"
         page = browser.new_page()
         page.set_viewport_size({"width": 1800, "height": 1000})  # narrower folds the schedule
         page.set_default_timeout(120_000)
@@ -443,7 +426,6 @@ def test_the_dashboard_lists_deployments_and_runs_one_started_from_its_form(
         page.get_by_role("listitem").filter(has_text="Artifacts").first.click()
         summary = page.get_by_text("accepted 0, rejected 0").first  # the ingest artifact
         sync_api.expect(summary).to_be_visible()
-        browser.close()
     service.stop()
 
 

@@ -1,8 +1,8 @@
 """The `humanego` console command: one Typer app; each `flows/cli/<area>.py` adds its subcommands.
 
 Importing a module registers its subcommands on `app` (see flows/cli/app.py): bench; evaluate,
-evals, probe; ingest, recordings; preprocess, datasets; serve, watch, server; synth, preview;
-train, runs.
+evals, probe; ingest, recordings; preprocess, datasets; report; serve, watch, server; synth,
+preview; train, runs.
 """
 
 import atexit
@@ -22,6 +22,7 @@ from flows.cli import (  # noqa: E402, F401
     evaluate,
     ingest,
     preprocess,
+    report,
     serve,
     synth,
     train,
