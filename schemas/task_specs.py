@@ -2,17 +2,33 @@
 
 The specs are data contracts that ingest and preprocessing read without the simulator, so the
 built-in ones live here; a simulated task (`sim_eval/tasks/<task>.py`) refers to its spec, and
-`register_task_spec` adds one at run time (a test's task, a lab's declared task).
+`register_task_spec` adds one at run time (a test's task). A lab's own task, which has no
+simulation, is declared without code in a TOML file (`load_task_file`, issue 30 item 5):
+`<data_dir>/tasks/<name>.toml` or `task.toml` in its inbox folder, found by `get_task_spec` in
+the folders `declare_task_folders` names (storage/settings.py names the data dir's).
+
+    description = "Put the cup on the saucer."
+    arms = ["right"]
+    anchor = "cup"            # optional: the first object
+    max_episode_s = 30.0      # optional
+    [[objects]]
+    name = "cup"
+    prompt = "red cup"
+    appearance = { hsv_low = [0, 120, 80], hsv_high = [8, 255, 255] }
 """
 
 from __future__ import annotations
 
+import tomllib
+from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from schemas.constants import DEFAULT_TASK
-from schemas.errors import HumanEgoError, UnknownTaskError
+from schemas.errors import HumanEgoError, UnknownTaskError, first_validation_error
+
+TASK_FILE = "task.toml"  # a task's declaration inside its inbox folder
 
 
 class AppearanceHint(BaseModel):
@@ -25,8 +41,12 @@ class AppearanceHint(BaseModel):
     min_area_frac: float = 0.001
     max_area_frac: float = 0.25
 
+    model_config = ConfigDict(extra="forbid")  # a misspelt key in a task file is an error
+
 
 class ObjectSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
     name: str
     prompt: str  # text prompt for a neural detector (Grounding DINO)
     appearance: AppearanceHint
@@ -34,6 +54,8 @@ class ObjectSpec(BaseModel):
 
 
 class TaskSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
     name: str
     description: str
     objects: list[ObjectSpec]
@@ -43,7 +65,16 @@ class TaskSpec(BaseModel):
     # Kept because the spec is part of the objects and rows artefact keys (tasks/pipeline.py):
     # dropping it would invalidate every cached artefact. Remove with the next stage version.
     scene: str
-    max_episode_s: float = Field(30.0, description="simulated evaluation timeout")
+    max_episode_s: float = Field(30.0, gt=0, description="simulated evaluation timeout")
+
+    @model_validator(mode="after")
+    def _anchor_is_an_object(self) -> TaskSpec:
+        names = [o.name for o in self.objects]
+        if self.anchor not in names:
+            raise ValueError(f"anchor {self.anchor!r} is none of the objects {names}")
+        if not self.arms:
+            raise ValueError("arms: at least one of left, right")
+        return self
 
     def object(self, name: str) -> ObjectSpec:
         return next(o for o in self.objects if o.name == name)
@@ -95,8 +126,55 @@ def task_spec_names() -> list[str]:
 
 
 def get_task_spec(name: str) -> TaskSpec:
+    """The built-in, registered or declared (`declare_task_folders`) spec of that name."""
+    if name not in _TASK_SPECS and (spec := _declared(name)) is not None:
+        register_task_spec(spec)
     try:
         return _TASK_SPECS[name]
     except KeyError:
         known = ", ".join(task_spec_names())
         raise UnknownTaskError(f"unknown task {name!r}: expected one of {known}") from None
+
+
+# Where `get_task_spec` looks for a declared task it does not know yet: a folder of
+# <name>.toml files and an inbox root whose <name>/task.toml declares one.
+_DECLARATIONS: dict[str, Path] = {}
+
+
+def declare_task_folders(tasks_dir: Path, inbox_dir: Path) -> None:
+    """The data dir's declaration folders (the settings last read name them)."""
+    _DECLARATIONS.update(tasks=Path(tasks_dir), inbox=Path(inbox_dir))
+
+
+def load_task_file(path: Path, name: str) -> TaskSpec:
+    """The spec a TOML file declares for task `name` (the file's stem or its inbox folder's
+    name); one error line naming the file and the key on a malformed file."""
+    try:
+        data = tomllib.loads(Path(path).read_text())
+    except tomllib.TOMLDecodeError as error:
+        raise HumanEgoError(f"{path}: not TOML: {error}") from None
+    for key in ("name", "scene"):
+        if key in data:
+            raise HumanEgoError(f"{path}: {key}: not a key of a task file (the name is {name!r})")
+    objects = data.get("objects")
+    if "anchor" not in data and isinstance(objects, list) and objects:
+        data["anchor"] = objects[0].get("name") if isinstance(objects[0], dict) else None
+    try:
+        return TaskSpec.model_validate({"description": "", **data, "name": name, "scene": name})
+    except ValidationError as error:
+        # A misspelt key also leaves a required one missing: name the misspelt one.
+        extra = [e for e in error.errors() if e["type"] == "extra_forbidden"]
+        if extra:
+            field = ".".join(str(part) for part in extra[0]["loc"])
+            raise HumanEgoError(f"{path}: {field}: not a key of a task file") from None
+        field, message, value = first_validation_error(error)
+        got = "" if isinstance(value, dict) else f", got {value!r}"
+        raise HumanEgoError(f"{path}: {field or 'file'}: {message}{got}") from None
+
+
+def _declared(name: str) -> TaskSpec | None:
+    if not _DECLARATIONS:
+        return None
+    files = (_DECLARATIONS["tasks"] / f"{name}.toml", _DECLARATIONS["inbox"] / name / TASK_FILE)
+    path = next((f for f in files if f.is_file()), None)
+    return None if path is None else load_task_file(path, name)

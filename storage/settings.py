@@ -21,6 +21,7 @@ from pydantic_settings import (
 )
 
 from schemas.errors import HumanEgoError, first_validation_error
+from schemas.task_specs import declare_task_folders
 from storage.location import Location, check_data_dir, disk_faults, is_url, store_location
 
 
@@ -137,4 +138,6 @@ def load_settings(settings_cls: type[S]) -> S:
 
 
 def get_settings() -> Settings:
-    return load_settings(Settings)
+    settings = load_settings(Settings)
+    declare_task_folders(settings.local_root / "tasks", settings.inbox_dir)  # lab tasks (TOML)
+    return settings

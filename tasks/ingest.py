@@ -28,6 +28,7 @@ from typing import Literal
 from pydantic import BaseModel
 
 from schemas.errors import InvalidRecordingError, UnknownTaskError
+from schemas.task_specs import TASK_FILE
 from storage.location import disk_faults
 from storage.raw_store import (
     hash_upload,
@@ -106,11 +107,12 @@ class IngestSummary(BaseModel):
 
 
 def uploads_in(folder: Path, task: str, home: Path | None = None) -> list[Upload]:
-    """The uploads among one folder's entries (hidden files and `.done` markers aside)."""
+    """The uploads among one folder's entries (hidden files, `.done` markers and the task's
+    declaration `task.toml` aside)."""
     found: dict[str, Upload] = {}
     for entry in sorted(folder.iterdir()):
         name = entry.name
-        if name.startswith(".") or name.endswith(".done"):
+        if name.startswith(".") or name.endswith(".done") or name == TASK_FILE:
             continue
         is_dir = entry.is_dir() and not entry.is_symlink()
         if name.endswith(".vrs") and not is_dir:

@@ -12,6 +12,7 @@ import pkgutil
 from schemas.errors import UnknownTaskError
 from schemas.task_specs import get_task_spec, register_task_spec
 from sim_eval.task import SimTask
+from storage.settings import get_settings
 
 _TASKS: dict[str, SimTask] = {}
 
@@ -31,6 +32,7 @@ def get_task(name: str) -> SimTask:
     """The simulated task of that name; one error line for a name no task has, and another
     for a task with a spec but no simulation (a lab's own task)."""
     if name not in _TASKS:
+        get_settings()  # names the data dir's task files: a declared task is known, not simulated
         get_task_spec(name)
         known = ", ".join(task_names())
         raise UnknownTaskError(f"task {name!r} has no simulation: simulated tasks are {known}")
