@@ -10,11 +10,11 @@ import gc
 import sys
 
 # jsonschema, which Prefect imports, compiles rfc3987_syntax's Lark grammar for its "iri" format
-# checker at import: about half of Prefect's import time here (2.6 of 5.1 s). No schema of ours
+# checker at import, about half of Prefect's import time (docs/results.md). No schema of ours
 # uses that format, so the command line goes without the checker (jsonschema skips a missing one).
 sys.modules.setdefault("rfc3987_syntax", None)  # type: ignore[arg-type]
-# The interpreter's last garbage collection walks every object the libraries left: a sixth of a
-# list command's time. What is alive at exit is freed with the process anyway.
+# The interpreter's last garbage collection walks every object the libraries left, a good part of
+# a list command's time. What is alive at exit is freed with the process anyway.
 atexit.register(gc.freeze)
 
 from flows.cli import (  # noqa: E402, F401
