@@ -39,9 +39,9 @@ from schemas.constants import (
     TOKEN_DIM,
 )
 from schemas.dataset import EPISODE_SCHEMA, FRAME_SCHEMA, DatasetInfo, FeatureInfo, check_schema
-from schemas.errors import HumanEgoError, NotFoundError
+from schemas.errors import HumanEgoError, NotFoundError, StorageError
 from storage.artefacts import artefact_key
-from storage.location import LocalFolder, Location, disk_fault
+from storage.location import LocalFolder, Location, disk_faults
 from storage.registry import DatasetRow, Registry
 from storage.settings import get_settings
 
@@ -360,18 +360,16 @@ class DatasetWriter:
 
     @contextmanager
     def _disk_faults(self) -> Iterator[None]:
+        """`storage.location.disk_faults`, the temporary folder removed before the line."""
         try:
-            yield
-        except OSError as error:
-            fault = disk_fault(
-                error,
+            with disk_faults(
                 f"dataset {self.location.url(self.dataset_id)}",
                 then="the half-written folder was removed",
-            )
-            if fault is None:
-                raise
+            ):
+                yield
+        except StorageError:
             self.abort()
-            raise fault from error
+            raise
 
     def __enter__(self) -> DatasetWriter:
         return self
@@ -471,15 +469,21 @@ def registered_datasets(registry: Registry, task: str | None = None) -> list[Dat
         return list(session.scalars(query))
 
 
-def open_registered_dataset(registry: Registry, dataset_id: str) -> Dataset:
-    """Open a dataset by its registry id (what `humanego train --dataset ID` resolves).
-
-    A dataset in an object store is read from this machine's cached copy of it.
-    """
+def registered_dataset(registry: Registry, dataset_id: str) -> DatasetRow:
+    """A dataset's registry row by its id (`humanego datasets show ID`)."""
     with registry.transaction() as session:
         row = session.get(DatasetRow, dataset_id)
     if row is None:
         raise NotFoundError(
             f"dataset {dataset_id!r}: not in the registry (see `humanego datasets`)"
         )
+    return row
+
+
+def open_registered_dataset(registry: Registry, dataset_id: str) -> Dataset:
+    """Open a dataset by its registry id (what `humanego train --dataset ID` resolves).
+
+    A dataset in an object store is read from this machine's cached copy of it.
+    """
+    row = registered_dataset(registry, dataset_id)
     return open_dataset(get_settings().store("datasets").local_path(row.path), uri=row.path)

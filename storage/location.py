@@ -68,25 +68,17 @@ def check_data_dir(value: str) -> str:
     return value.rstrip("/")
 
 
-def disk_fault(error: OSError, what: str, then: str = "") -> StorageError | None:
-    """One line for a write the disk refused (full, over quota, read-only, not ours) naming
-    `what` was written, or None for any other OSError: a bug, which keeps its traceback."""
-    if error.errno not in _DISK_FAULTS:
-        return None
-    reason = os.strerror(error.errno).lower()
-    return StorageError(f"{what}: {reason}" + (f"; {then}" if then else ""))
-
-
 @contextmanager
 def disk_faults(what: str, then: str = "") -> Iterator[None]:
-    """Raise the block's disk faults as `disk_fault`'s one line."""
+    """A write the disk refuses (full, over quota, read-only, not ours) becomes one StorageError
+    line naming `what` was written; any other OSError is a bug and keeps its traceback."""
     try:
         yield
     except OSError as error:
-        fault = disk_fault(error, what, then)
-        if fault is None:
+        if error.errno not in _DISK_FAULTS:
             raise
-        raise fault from error
+        reason = os.strerror(error.errno).lower()
+        raise StorageError(f"{what}: {reason}" + (f"; {then}" if then else "")) from error
 
 
 def absolute(data_dir: str) -> str:

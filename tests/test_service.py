@@ -10,7 +10,6 @@ import contextlib
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -31,6 +30,7 @@ from flows.deployments import EVALUATE, INGEST, NIGHTLY, PREPROCESS, TRAIN, buil
 from flows.evaluate import evaluate
 from flows.preprocess import preprocess
 from flows.retrain import retrain_and_evaluate
+from flows.service.local_server import free_port
 from flows.service.settings import ServiceSettings
 from flows.service.watcher import InboxWatcher, unbuilt_tasks
 from storage.best_runs import best_runs
@@ -56,12 +56,6 @@ TINY_TRAINING = [  # a policy in seconds: the service is under test here, not th
 ]
 HUMANEGO = str(Path(sys.executable).parent / "humanego")
 SERVICE_TIMEOUT_S = 900.0
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def drop_upload(upload: Path, inbox: Path) -> None:

@@ -92,14 +92,9 @@ def _datasets(registry: Registry) -> list[dict]:
 
 
 def _dataset(registry: Registry, dataset_id: str) -> dict:
-    from schemas.errors import NotFoundError
+    from storage.datasets import registered_dataset
 
-    row = next((d for d in _datasets(registry) if d["id"] == dataset_id), None)
-    if row is None:
-        raise NotFoundError(
-            f"dataset {dataset_id!r}: not in the registry (see `humanego datasets`)"
-        )
-    return row
+    return registered_dataset(registry, dataset_id).as_row()
 
 
 list_command(

@@ -25,15 +25,15 @@ import threading
 import time
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
 from flows.service.settings import ServiceSettings, get_service_settings, prefect_credentials
+from flows.service.supervise import SERVER_START_TIMEOUT_S, Child, prefect_env, wait_healthy
 from schemas.errors import HumanEgoError
+from storage.raw_store import write_json_atomic
 
 log = logging.getLogger(__name__)
 SERVER_FILE = "server.json"
 LEASE_FILE = "server.lease"  # its mtime: when a command last used the local server
-START_TIMEOUT_S = 240.0  # two busy cores: a first start migrates the server's database
 POLL_S = 15.0
 
 
@@ -44,16 +44,12 @@ class ServerInfo:
     kind: str  # "serve" | "local"
 
 
-def prefect_home(settings: ServiceSettings) -> Path:
-    return settings.path("prefect").resolve()
-
-
 def read_server(settings: ServiceSettings) -> ServerInfo | None:
     """The server the data dir's `server.json` names, if its owner lives and it answers."""
     import httpx
     import psutil
 
-    path = prefect_home(settings) / SERVER_FILE
+    path = settings.prefect_home / SERVER_FILE
     try:
         info = ServerInfo(**json.loads(path.read_text()))
     except (OSError, ValueError, TypeError):
@@ -69,16 +65,12 @@ def read_server(settings: ServiceSettings) -> ServerInfo | None:
 
 def write_server(settings: ServiceSettings, info: ServerInfo) -> None:
     """Atomically: a reader sees the old file or the new one, never half of one."""
-    home = prefect_home(settings)
-    home.mkdir(parents=True, exist_ok=True)
-    tmp = home / f".{SERVER_FILE}.{os.getpid()}"
-    tmp.write_text(json.dumps(asdict(info)))
-    tmp.replace(home / SERVER_FILE)
+    write_json_atomic(settings.prefect_home / SERVER_FILE, asdict(info))
 
 
 def remove_server(settings: ServiceSettings, pid: int) -> None:
     """Remove `server.json` if it still names `pid`'s server."""
-    path = prefect_home(settings) / SERVER_FILE
+    path = settings.prefect_home / SERVER_FILE
     with contextlib.suppress(OSError, ValueError, TypeError):
         if json.loads(path.read_text())["pid"] == pid:
             path.unlink()
@@ -95,8 +87,7 @@ def ensure_server(settings: ServiceSettings) -> str:
     """The API URL of a running server for this data dir, starting a local one if none runs."""
     if (info := read_server(settings)) is not None:
         return info.url
-    home = prefect_home(settings)
-    home.mkdir(parents=True, exist_ok=True)
+    home = settings.prefect_home
     # One starter at a time: two commands started together share one server.
     with (home / "server.start.lock").open("w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
@@ -112,7 +103,7 @@ def ensure_server(settings: ServiceSettings) -> str:
                 stdout=out,
                 stderr=subprocess.STDOUT,
             )
-        deadline = time.monotonic() + START_TIMEOUT_S
+        deadline = time.monotonic() + SERVER_START_TIMEOUT_S
         while time.monotonic() < deadline:
             if (info := read_server(settings)) is not None:
                 return info.url
@@ -122,7 +113,7 @@ def ensure_server(settings: ServiceSettings) -> str:
                 )
             time.sleep(0.5)
         starter.terminate()
-        raise HumanEgoError(f"local prefect server: not up after {START_TIMEOUT_S:.0f} s")
+        raise HumanEgoError(f"local prefect server: not up after {SERVER_START_TIMEOUT_S:.0f} s")
 
 
 @contextlib.contextmanager
@@ -143,10 +134,10 @@ def use_server(settings: ServiceSettings | None = None, heartbeats: bool = True)
 
     settings = settings or get_service_settings()
     url = PREFECT_API_URL.value() or ensure_server(settings)
-    prefect_home(settings).mkdir(parents=True, exist_ok=True)
-    lease = prefect_home(settings) / LEASE_FILE
+    home = settings.prefect_home
+    lease = home / LEASE_FILE
     update = {
-        PREFECT_HOME: prefect_home(settings),
+        PREFECT_HOME: home,
         PREFECT_API_URL: url,
         PREFECT_SERVER_ANALYTICS_ENABLED: False,
     }
@@ -198,22 +189,21 @@ def active_flow_runs(url: str, settings: ServiceSettings) -> int:
 
 def run_local_server(settings: ServiceSettings) -> None:
     """Start a server on a free loopback port, publish it, and stop it once idle or signalled."""
-    from flows.service.supervise import Child, prefect_env, wait_healthy
-
     local = settings.model_copy(update={"host": "127.0.0.1", "port": free_port()})
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    lease = prefect_home(settings) / LEASE_FILE
+    home = settings.prefect_home
+    lease = home / LEASE_FILE
     server = Child(
         "prefect server",
         [sys.executable, "-m", "prefect", "server", "start", "--host", local.host,
          "--port", str(local.port)],
         prefect_env(local),
-        prefect_home(settings) / "server.log",
+        home / "server.log",
     )  # fmt: skip
     try:
-        wait_healthy(local.api_url, server, START_TIMEOUT_S, auth_headers(settings))
+        wait_healthy(local.api_url, server, SERVER_START_TIMEOUT_S, auth_headers(settings))
         write_server(settings, ServerInfo(url=local.api_url, pid=os.getpid(), kind="local"))
         log.info("local prefect server on %s; idle stop after %.0f s", local.api_url,
                  settings.server_idle_s)  # fmt: skip

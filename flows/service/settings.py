@@ -68,6 +68,11 @@ class ServiceSettings(Settings):
         return f"http://{self.host}:{self.port}/api"
 
     @property
+    def prefect_home(self) -> Path:
+        """PREFECT_HOME of every server and client of this data dir (created)."""
+        return self.path("prefect").resolve()
+
+    @property
     def loopback(self) -> bool:
         try:
             return ipaddress.ip_address(self.host).is_loopback

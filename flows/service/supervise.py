@@ -39,7 +39,7 @@ def prefect_env(settings: ServiceSettings) -> dict[str, str]:
     """The environment of every child: one Prefect home, one API, analytics off (no network)."""
     env = dict(os.environ)
     env.update(
-        PREFECT_HOME=str(settings.path("prefect").resolve()),
+        PREFECT_HOME=str(settings.prefect_home),
         PREFECT_API_URL=settings.api_url,
         PREFECT_SERVER_API_HOST=settings.host,
         PREFECT_SERVER_API_PORT=str(settings.port),
