@@ -101,26 +101,26 @@ def publish_dataset_task(summary: PreprocessSummary) -> None:
 @flow(name="preprocess", task_runner=task_runner(get_service_settings()))
 def preprocess(
     task: str | None = None,
-    recording_id: str | None = None,
+    recording_ids: list[str] | None = None,
     params: PreprocessParams | None = None,
 ) -> PreprocessSummary:
-    """Build (or find) the dataset of a robot task's accepted recordings, or of one recording
-    (`params`: every stage's parameters; a change reruns that stage and those after it)."""
+    """Build (or find) the dataset of a robot task's accepted recordings, or of the recordings
+    named (`params`: every stage's parameters; a change reruns that stage and those after it)."""
     logging.getLogger("prefect.task_runs").addFilter(_BAD_INPUT_FILTER)  # once: same object
     params = params or PreprocessParams()
-    summary = build_dataset(task, recording_id, params)
+    summary = build_dataset(task, recording_ids, params)
     publish_dataset_task(summary)
     return summary
 
 
 def build_dataset(
-    task: str | None, recording_id: str | None, params: PreprocessParams
+    task: str | None, recording_ids: list[str] | None, params: PreprocessParams
 ) -> PreprocessSummary:
     logger = get_run_logger()
     settings = get_settings()
     store = ArtefactStore.from_settings(settings)
     with Registry.from_settings(settings) as registry:
-        task_name, recordings = select_recordings(registry, task, recording_id)
+        task_name, recordings = select_recordings(registry, task, recording_ids)
         chains = {rec.id: submit_stages(rec, params, store) for rec in recordings}
         keys: dict[str, dict[str, str]] = {}
         failures: dict[str, str] = {}

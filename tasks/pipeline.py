@@ -412,18 +412,24 @@ class PreprocessSummary(BaseModel):
 
 
 def select_recordings(
-    registry: Registry, task: str | None, recording_id: str | None
+    registry: Registry, task: str | None, recording_ids: list[str] | None
 ) -> tuple[str, list[RecordingRow]]:
-    """The accepted recordings of a task, or the one recording asked for."""
-    if (task is None) == (recording_id is None):
+    """The accepted recordings of a task, or the ones asked for (all of one task)."""
+    if (task is None) == (not recording_ids):
         raise HumanEgoError("preprocess: give exactly one of --task or --recording")
-    if recording_id is not None:
-        row = registry.recording(recording_id)
-        if row is None:
-            raise NotFoundError(f"recording {recording_id!r}: not in the registry")
-        if row.status != "accepted":
-            raise HumanEgoError(f"recording {recording_id!r}: {row.status} ({row.error})")
-        return row.task, [row]
+    if recording_ids:
+        rows = []
+        for recording_id in recording_ids:
+            row = registry.recording(recording_id)
+            if row is None:
+                raise NotFoundError(f"recording {recording_id!r}: not in the registry")
+            if row.status != "accepted":
+                raise HumanEgoError(f"recording {recording_id!r}: {row.status} ({row.error})")
+            rows.append(row)
+        if len({row.task for row in rows}) > 1:
+            tasks = ", ".join(sorted({row.task for row in rows}))
+            raise HumanEgoError(f"preprocess: the recordings are of several tasks ({tasks})")
+        return rows[0].task, rows
     get_task_spec(task)
     rows = registry.recordings(task=task, status="accepted")
     if not rows:

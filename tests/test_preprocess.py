@@ -272,7 +272,7 @@ def test_flow_refuses_a_task_without_recordings(prefect_harness, data_settings):
 
 def test_flow_needs_exactly_one_of_task_and_recording(prefect_harness, data_settings):
     with pytest.raises(HumanEgoError, match="exactly one of --task or --recording"):
-        preprocess(task="serve_bread", recording_id="abc")
+        preprocess(task="serve_bread", recording_ids=["abc"])
 
 
 def test_a_killed_run_resumes_from_the_finished_artefacts(

@@ -193,7 +193,7 @@ def test_deployments_have_typed_parameter_forms() -> None:
     assert deployments["ingest"].parameters == {"preprocess_after": True}
     # The forms are the same parameter models that `--set` fills on the command line.
     form = parameter_schema(preprocess.fn).model_dump()
-    assert set(form["properties"]) == {"task", "recording_id", "params"}
+    assert set(form["properties"]) == {"task", "recording_ids", "params"}
     stages = form["definitions"]["PreprocessParams"]["properties"]
     assert set(stages) == {"decode", "phases", "retarget", "objects", "rows", "visual", "dataset"}
     trials = parameter_schema(evaluate.fn).model_dump()["definitions"]

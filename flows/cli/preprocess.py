@@ -15,7 +15,7 @@ if TYPE_CHECKING:
     from storage.registry import Registry
 
 
-def _preprocess_with_progress(task: str | None, recording: str | None, params):
+def _preprocess_with_progress(task: str | None, recordings: list[str], params):
     """Run the flow in a worker thread; a bar on stderr counts its finished stage tasks."""
     from concurrent.futures import ThreadPoolExecutor
 
@@ -28,7 +28,7 @@ def _preprocess_with_progress(task: str | None, recording: str | None, params):
     from tasks.pipeline import STAGES, select_recordings
 
     with open_registry() as registry:
-        _, recordings = select_recordings(registry, task, recording)  # bad input fails here
+        _, rows = select_recordings(registry, task, recordings)  # bad input fails here
     run_name = f"preprocess-{uuid.uuid4().hex[:12]}"
     runs_of_this_flow = FlowRunFilter(name=FlowRunFilterName(any_=[run_name]))
     with (
@@ -42,10 +42,10 @@ def _preprocess_with_progress(task: str | None, recording: str | None, params):
             contextvars.copy_context().run,
             preprocess.with_options(flow_run_name=run_name),
             task=task,
-            recording_id=recording,
+            recording_ids=recordings or None,
             params=params,
         )
-        bar = progress.add_task("preprocess", total=len(STAGES) * len(recordings) + 1)
+        bar = progress.add_task("preprocess", total=len(STAGES) * len(rows) + 1)
         while not job.done():
             time.sleep(0.5)
             runs = client.read_task_runs(flow_run_filter=runs_of_this_flow)
@@ -58,7 +58,9 @@ def _preprocess_with_progress(task: str | None, recording: str | None, params):
 @command("preprocess")
 def preprocess_command(
     task: str | None = typer.Option(None, "--task", help="every accepted recording of a task"),
-    recording: str | None = typer.Option(None, "--recording", help="one recording id"),
+    recordings: list[str] = typer.Option(
+        [], "--recording", help="a recording id (repeatable: a dataset of those recordings)"
+    ),
     overrides: list[str] = overrides_option(),
 ) -> None:
     """Build the dataset of a task's recordings (cached stages: a rerun redoes only changes).
@@ -72,7 +74,7 @@ def preprocess_command(
 
     params = apply_overrides(PreprocessParams(), overrides)  # a bad key fails here, in one line
     with use_server():
-        summary = _preprocess_with_progress(task, recording, params)
+        summary = _preprocess_with_progress(task, recordings, params)
     for recording_id, reason in summary.failures.items():
         typer.echo(f"error: recording {recording_id}: {reason}", err=True)
     if summary.dataset_id is None:
