@@ -127,11 +127,21 @@ def dataset_id(task: str, recording_keys: Mapping[str, str], params: BaseModel) 
     return f"{task}-{artefact_key('dataset', DATASET_VERSION, recording_keys, params)[:16]}"
 
 
-class _RunningStats:
-    """Exact mean/std/min/max per element over valid entries; quantiles from a bounded sample."""
+class RunningStats:
+    """Exact mean/std/min/max per element over valid entries; quantiles from a bounded sample.
 
-    def __init__(self, shape: tuple[int, ...], max_sample_rows: int) -> None:
+    `quantiles` name the stats `q01`, `q99`, ...: ours (STAT_NAMES) by default; the LeRobot
+    export asks for LeRobot's five.
+    """
+
+    def __init__(
+        self,
+        shape: tuple[int, ...],
+        max_sample_rows: int,
+        quantiles: tuple[float, ...] = (0.01, 0.99),
+    ) -> None:
         self.shape = shape
+        self.quantiles = quantiles
         self.count = np.zeros(shape, np.int64)
         self.sum = np.zeros(shape)
         self.sumsq = np.zeros(shape)
@@ -172,18 +182,30 @@ class _RunningStats:
         sample = np.concatenate(self.sample) if self.sample else np.full((1, *self.shape), np.nan)
         with warnings.catch_warnings():  # all-NaN columns (never-valid elements) are expected
             warnings.simplefilter("ignore", RuntimeWarning)
-            q01 = np.nanquantile(sample, 0.01, axis=0)
-            q99 = np.nanquantile(sample, 0.99, axis=0)
+            qs = {
+                f"q{round(q * 100):02d}": np.nanquantile(sample, q, axis=0) for q in self.quantiles
+            }
         out = {
             "mean": mean,
             "std": std,
             "min": np.where(seen, self.min, 0.0),
             "max": np.where(seen, self.max, 0.0),
-            "q01": np.where(seen, np.nan_to_num(q01), 0.0),
-            "q99": np.where(seen, np.nan_to_num(q99), 0.0),
+            **{name: np.where(seen, np.nan_to_num(q), 0.0) for name, q in qs.items()},
             "count": self.count,
         }
         return {k: np.asarray(v).tolist() for k, v in out.items()}
+
+
+def valid_elements(values: np.ndarray, mask: Any | None) -> np.ndarray:
+    """Which elements of a feature's `values` (n, *shape) count in its statistics: the finite
+    ones that its mask (n, ...) calls valid; a mask entry covers a whole entity row (or a single
+    action element)."""
+    valid = np.isfinite(values)
+    if mask is None:
+        return valid
+    n, shape = len(values), values.shape[1:]
+    mask = np.asarray(mask, bool).reshape(n, -1)
+    return valid & mask.reshape(n, *mask.shape[1:], *([1] * (len(shape) - 1)))
 
 
 def _column(name: str, values: Any, n: int) -> pa.Array:
@@ -229,7 +251,7 @@ class DatasetWriter:
         self._episodes: list[dict[str, Any]] = []
         self._rows = 0
         self._stats = {
-            name: _RunningStats(tuple(FEATURES[name].shape), max_stats_sample_rows)
+            name: RunningStats(tuple(FEATURES[name].shape), max_stats_sample_rows)
             for name in STATS_FEATURES
         }
 
@@ -280,17 +302,9 @@ class DatasetWriter:
 
     def _update_stats(self, columns: Mapping[str, Any], n: int) -> None:
         for name, mask_name in STATS_FEATURES.items():
-            shape = tuple(FEATURES[name].shape)
-            values = np.asarray(columns[name], np.float64).reshape(n, *shape)
-            if mask_name is None:
-                valid = np.ones_like(values, bool)
-            else:
-                mask = np.asarray(columns[mask_name], bool).reshape(n, -1)
-                # A mask entry covers a whole entity row (or a single action element).
-                valid = np.broadcast_to(
-                    mask.reshape(n, *mask.shape[1:], *([1] * (len(shape) - 1))), values.shape
-                )
-            self._stats[name].update(values, valid & np.isfinite(values))
+            values = np.asarray(columns[name], np.float64).reshape(n, *FEATURES[name].shape)
+            mask = None if mask_name is None else columns[mask_name]
+            self._stats[name].update(values, valid_elements(values, mask))
 
     def _write_rows(self, table: pa.Table) -> None:
         while table.num_rows:

@@ -1,7 +1,7 @@
 """The `humanego` console command: one Typer app; each `flows/cli/<area>.py` adds its subcommands.
 
-Importing a module registers its subcommands on `app` (see flows/cli/app.py): bench; evaluate,
-evals, probe; ingest, recordings; preprocess, datasets; report; serve, watch, server; synth,
+Importing a module registers its subcommands on `app` (flows/cli/app.py): bench; evaluate, evals,
+probe; export; ingest, recordings; preprocess, datasets; report; serve, watch, server; synth,
 preview; train, runs.
 """
 
@@ -20,6 +20,7 @@ atexit.register(gc.freeze)
 from flows.cli import (  # noqa: E402, F401
     bench,
     evaluate,
+    export,
     ingest,
     preprocess,
     report,
