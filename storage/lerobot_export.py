@@ -273,9 +273,10 @@ def _write(
     writer: pq.ParquetWriter | None = None
     try:
         for exported, source_index in enumerate(export_order(dataset)):
-            source = dataset.frames.to_table(
-                filter=pc.field("episode_index") == source_index
-            ).sort_by("index")
+            source = dataset.frames.to_table(filter=pc.field("episode_index") == source_index)
+            # Rows come in file order, which our writer keeps sorted: sorting (a copy) is rare.
+            if np.any(np.diff(source.column("index").to_numpy()) < 0):
+                source = source.sort_by("index")
             first = sum(e["length"] for e in episodes)
             table = _episode_table(source, schema, exported, first)
             if writer is not None and file_bytes + table.nbytes > DATA_FILE_SIZE_MB * 2**20:

@@ -41,9 +41,12 @@ TASK = get_task_spec("serve_bread").description
 
 @pytest.fixture(scope="module")
 def twelve_episodes(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """12 synthetic Serve Bread episodes of 90 frames, the last two for validation."""
+    """12 synthetic Serve Bread episodes of 90 frames, the first two for validation (so the
+    export, training episodes first, reorders them)."""
     root = tmp_path_factory.mktemp("datasets")
-    return write_synthetic_dataset(root, episodes=EPISODES, length=LENGTH, val_episodes=VAL)
+    return write_synthetic_dataset(
+        root, episodes=EPISODES, length=LENGTH, val_episodes=VAL, val_first=True
+    )
 
 
 @pytest.fixture(scope="module")
@@ -52,9 +55,14 @@ def exported(twelve_episodes: Path, tmp_path_factory: pytest.TempPathFactory) ->
     return export_lerobot(open_dataset(twelve_episodes), out)
 
 
-def _ours(dataset_dir: Path) -> dict[str, np.ndarray]:
-    """Our frame columns as flat arrays (n, width), in `index` order."""
-    table = open_dataset(dataset_dir).frames.to_table().sort_by("index")
+def _ours(dataset_dir: Path, exported: Path) -> dict[str, np.ndarray]:
+    """Our frame columns as flat arrays (n, width), in the export's row order (found through
+    the `humanego/` columns of its episodes)."""
+    episodes = pq.read_table(exported / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
+    starts = episodes["humanego/dataset_from_index"].to_pylist()
+    lengths = episodes["length"].to_pylist()
+    rows = np.concatenate([np.arange(a, a + n) for a, n in zip(starts, lengths, strict=True)])
+    table = open_dataset(dataset_dir).frames.to_table().sort_by("index").take(rows)
     return {
         name: np.stack(table.column(name).to_numpy(zero_copy_only=False)).astype(np.float32)
         for name in VECTOR_NAMES
@@ -87,6 +95,7 @@ def test_export_writes_the_lerobot_v3_layout(exported: Path) -> None:
     assert bounds == [(90 * e, 90 * (e + 1)) for e in range(EPISODES)]
     assert episodes["tasks"].to_pylist() == [[TASK]] * EPISODES
     assert episodes["humanego/split"].to_pylist() == ["train"] * 10 + ["val"] * 2
+    assert episodes["humanego/episode_index"].to_pylist() == [*range(2, 12), 0, 1]
     assert set(episodes["data/file_index"].to_pylist()) == {0}
 
     tasks = pd.read_parquet(exported / "meta" / "tasks.parquet")
@@ -108,7 +117,7 @@ def test_export_frames_hold_our_values_and_our_jpeg_bytes(
     exported: Path, twelve_episodes: Path
 ) -> None:
     data = pq.read_table(exported / "data" / "chunk-000" / "file-000.parquet")
-    ours = _ours(twelve_episodes)
+    ours = _ours(twelve_episodes, exported)
     for name in VECTOR_NAMES:
         theirs = np.stack(data.column(name).to_numpy(zero_copy_only=False))
         np.testing.assert_array_equal(theirs, ours[name], err_msg=name)
@@ -128,7 +137,7 @@ def test_lerobot_dataset_opens_the_export_and_slices_our_action_chunk(
 ) -> None:
     """The real `LeRobotDataset`: length, features, fps, episode boundaries and one frame equal
     ours, and its `delta_timestamps` slice is our K-step action chunk, padded past the end."""
-    index = 10 * LENGTH + 70  # frame 70 of the first validation episode: 20 steps left
+    index = 10 * LENGTH + 70  # frame 70 of the first validation episode (our episode 0)
     out = tmp_path / "lerobot.npz"
     env = {"HF_HOME": str(tmp_path / "hf"), "PATH": "/usr/bin:/bin"}
     script = REPO / "tests" / "lerobot_roundtrip.py"
@@ -145,7 +154,7 @@ def test_lerobot_dataset_opens_the_export_and_slices_our_action_chunk(
     assert meta["episodes"] == [[LENGTH * e, LENGTH * (e + 1)] for e in range(EPISODES)]
     assert meta["task"] == TASK
 
-    ours = _ours(twelve_episodes)
+    ours = _ours(twelve_episodes, exported)
     for name in VECTOR_NAMES:
         np.testing.assert_array_equal(got[f"frame/{name}"], ours[name][index], err_msg=name)
     assert got["frame/index"] == index and got["frame/episode_index"] == 10
@@ -156,7 +165,7 @@ def test_lerobot_dataset_opens_the_export_and_slices_our_action_chunk(
     np.testing.assert_array_equal(their_image, image)
 
     data = load_policy_data(twelve_episodes)
-    rows, valid = data.chunk_rows(np.array([index]), CHUNK_SIZE)
+    rows, valid = data.chunk_rows(np.array([70]), CHUNK_SIZE)  # 20 steps left in the episode
     np.testing.assert_array_equal(got["chunk"], data.action[rows[0]])
     np.testing.assert_array_equal(got["chunk_is_pad"], ~valid[0])
     assert got["chunk_is_pad"].sum() == CHUNK_SIZE - 20
