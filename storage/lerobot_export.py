@@ -15,7 +15,8 @@ Choices:
 - Training episodes come first, then validation ones, so that `splits` can name each split as
   LeRobot's `start:end` episode range; every column of our episodes table is carried under
   `humanego/` (our episode index, recording id, split, REF pose, intrinsics).
-- Statistics are LeRobot's (min, max, mean, std, count, q01 ... q99); a masked feature counts only
+- Statistics are LeRobot's (min, max, mean, std, count, q01 ... q99), per episode in the episodes
+  table (LeRobot's dataset tools aggregate those) and in stats.json; a masked feature counts only
   its valid elements, as our own stats.json does.
 
 Streamed: one episode's rows are in memory at a time. Atomic: everything is written into a hidden
@@ -119,42 +120,54 @@ def _schema(features: dict[str, dict]) -> pa.Schema:
 
 
 class _Stats:
-    """LeRobot's stats.json, accumulated episode by episode."""
+    """LeRobot's statistics: each episode's own (the `stats/` columns of the episodes table,
+    which LeRobot's dataset tools aggregate) and the whole dataset's (stats.json)."""
 
     def __init__(self, features: dict[str, dict]) -> None:
+        self.features = features
         self.frames = 0
-        self.stats = {
+        self.total = self._fresh()
+
+    def _fresh(self) -> dict[str, RunningStats]:
+        return {
             name: RunningStats((3,) if ft["dtype"] == "image" else tuple(ft["shape"]),
                                MAX_STATS_SAMPLE_ROWS, QUANTILES)
-            for name, ft in features.items()
+            for name, ft in self.features.items()
         }  # fmt: skip
 
-    def update(self, source: pa.Table, table: pa.Table) -> None:
-        """`source`: the episode's rows as our dataset holds them; `table`: as exported."""
+    def add_episode(self, source: pa.Table, table: pa.Table) -> dict[str, dict[str, list]]:
+        """Count an episode in the totals and return its own statistics. `source`: its rows as
+        our dataset holds them (with the masks); `table`: as exported."""
         n = table.num_rows
         self.frames += n
-        for name, stats in self.stats.items():
+        episode = self._fresh()
+        for name in self.features:
             if name == IMAGE_KEY:
-                stats.update(*_image_pixels(table.column(name)))
-                continue
-            values = _numpy(table.column(name), n)
-            if (mask_name := STATS_FEATURES.get(name)) is not None:
-                shape = FEATURES[name].shape
-                ours = _numpy(source.column(name), n).reshape(n, *shape)
-                valid = valid_elements(ours, _numpy(source.column(mask_name), n)).reshape(n, -1)
+                values, valid = _image_pixels(table.column(name))
             else:
+                values = _numpy(table.column(name), n)
                 valid = np.isfinite(values)
-            stats.update(values, valid)
+                if (mask_name := STATS_FEATURES.get(name)) is not None:
+                    ours = _numpy(source.column(name), n).reshape(n, *FEATURES[name].shape)
+                    mask = _numpy(source.column(mask_name), n)
+                    valid = valid_elements(ours, mask).reshape(n, -1)
+            self.total[name].update(values, valid)
+            episode[name].update(values, valid)
+        return _lerobot_stats(episode, n)
 
     def result(self) -> dict[str, dict[str, list]]:
-        out = {}
-        for name, stats in self.stats.items():
-            result = stats.result()
-            result["count"] = [self.frames]  # LeRobot counts frames, not valid elements
-            if name == IMAGE_KEY:  # per channel, shaped (3, 1, 1) as LeRobot's image stats
-                result = {k: v if k == "count" else [[[c]] for c in v] for k, v in result.items()}
-            out[name] = result
-        return out
+        return _lerobot_stats(self.total, self.frames)
+
+
+def _lerobot_stats(stats: dict[str, RunningStats], frames: int) -> dict[str, dict[str, list]]:
+    out = {}
+    for name, running in stats.items():
+        result = running.result()
+        result["count"] = [frames]  # LeRobot counts frames, not valid elements
+        if name == IMAGE_KEY:  # per channel, shaped (3, 1, 1) as LeRobot's image stats
+            result = {k: v if k == "count" else [[[c]] for c in v] for k, v in result.items()}
+        out[name] = result
+    return out
 
 
 def _numpy(column: pa.ChunkedArray, n: int) -> np.ndarray:
@@ -291,7 +304,7 @@ def _write(
                 writer = pq.ParquetWriter(path, schema, compression="snappy")
             writer.write_table(table)
             file_bytes += table.nbytes
-            stats.update(source, table)
+            episode_stats = stats.add_episode(source, table)
             episodes.append(
                 {
                     "episode_index": exported,
@@ -304,6 +317,11 @@ def _write(
                     "meta/episodes/chunk_index": 0,
                     "meta/episodes/file_index": 0,
                     **{f"humanego/{k}": v for k, v in by_index[source_index].items()},
+                    **{
+                        f"stats/{name}/{stat}": value
+                        for name, per_stat in episode_stats.items()
+                        for stat, value in per_stat.items()
+                    },
                 }
             )
             del source, table

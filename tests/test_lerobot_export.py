@@ -110,6 +110,12 @@ def test_export_writes_the_lerobot_v3_layout(exported: Path) -> None:
         expected = (3, 1, 1) if name == IMAGE_KEY else tuple(info["features"][name]["shape"])
         assert np.shape(per_stat["mean"]) == expected, name
     assert 0.0 < np.min(stats[IMAGE_KEY]["mean"]) < np.max(stats[IMAGE_KEY]["max"]) <= 1.0
+    # Each episode's own statistics, which LeRobot's dataset tools aggregate, add up to these.
+    assert np.shape(episodes[f"stats/{IMAGE_KEY}/mean"].to_pylist()[0]) == (3, 1, 1)
+    for name in ("observation.ict_mask", "timestamp"):
+        means = np.array(episodes[f"stats/{name}/mean"].to_pylist())
+        counts = np.array(episodes[f"stats/{name}/count"].to_pylist())
+        np.testing.assert_allclose((means * counts).sum(0) / counts.sum(), stats[name]["mean"])
     assert not [p for p in exported.parent.iterdir() if p.name.startswith(".")]  # no temp left
 
 
