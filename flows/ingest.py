@@ -78,7 +78,8 @@ def ingest(inbox: str | None = None, preprocess_after: bool = False) -> IngestSu
     with `preprocess_after` (the service's deployment), start preprocessing what was accepted."""
     settings = get_settings()
     if inbox:
-        settings = settings.model_copy(update={"inbox": Path(inbox)})
+        # Built anew: a model_copy would keep the copied settings' cached `inbox_dir`.
+        settings = Settings(**{**settings.model_dump(), "inbox": Path(inbox)})
     logger = get_run_logger()
     with Registry.from_settings(settings) as registry:
         if recovered := reconcile(settings, registry):
