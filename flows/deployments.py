@@ -1,7 +1,8 @@
-"""The served deployments (DESIGN.md 5): one per verb, plus the nightly retrain-and-evaluate on
-its cron schedule. `main()` serves them all in one process (what `humanego serve` starts). Flow
-runs load their flow by module path, so a worker needs the package installed, not a checkout at
-the same path. Each deployment's form is its flow's typed parameters (pydantic models included).
+"""The served deployments (DESIGN.md 5): one per verb, the nightly retrain-and-evaluate on its
+cron schedule, and one per study. `main()` serves them all in one process (what `humanego serve`
+starts). Flow runs load their flow by module path, so a worker needs the package installed, not
+a checkout at the same path. Each deployment's form is its flow's typed parameters (pydantic
+models included).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from flows.ingest import ingest
 from flows.preprocess import preprocess
 from flows.retrain import retrain_and_evaluate
 from flows.service.settings import ServiceSettings, get_service_settings, prefect_credentials
+from flows.study import ablation_study, conditions_study, data_efficiency_study
 from flows.train import train
 
 # Deployment names (flow/deployment), as `run_deployment` and the watcher name them.
@@ -25,6 +27,11 @@ PREPROCESS = "preprocess/preprocess"
 TRAIN = "train/train"
 EVALUATE = "evaluate/evaluate"
 NIGHTLY = "retrain-and-evaluate/nightly"
+STUDIES = (
+    "study-data-efficiency/data-efficiency",
+    "study-ablation/ablation",
+    "study-conditions/conditions",
+)
 
 
 def build_deployments(settings: ServiceSettings) -> list[RunnerDeployment]:
@@ -42,6 +49,9 @@ def build_deployments(settings: ServiceSettings) -> list[RunnerDeployment]:
         retrain_and_evaluate.to_deployment(
             name="nightly", schedules=[nightly], entrypoint_type=module
         ),
+        data_efficiency_study.to_deployment(name="data-efficiency", entrypoint_type=module),
+        ablation_study.to_deployment(name="ablation", entrypoint_type=module),
+        conditions_study.to_deployment(name="conditions", entrypoint_type=module),
     ]
 
 

@@ -15,6 +15,7 @@ from tasks.plots import data_uri, is_number, success_png, training_curves_png
 if TYPE_CHECKING:  # the builders read these; importing them would import every stage
     from tasks.ingest import IngestSummary
     from tasks.pipeline import PreprocessSummary
+    from tasks.study import StudyRow
 
 
 def artifact_key(*parts: str) -> str:
@@ -83,6 +84,23 @@ def evaluation_markdown(run_id: str, of_run: list[Evaluation]) -> str:
         f"# Evaluations of `{run_id}`", "",
         f"![success per condition]({data_uri(success_png(latest))})", "",
         *_table(evaluation_rows(latest)),
+    ])  # fmt: skip
+
+
+def study_markdown(
+    title: str, study_id: str, rows: list[StudyRow], png: bytes, paths: dict[str, str]
+) -> str:
+    """A study's plot and table, and where its PNG, SVG and CSV files are."""
+    table = [
+        {"group": r.group, "point": r.label, "successes": f"{r.successes}/{r.trials}",
+         "success_rate": round(r.success_rate, 3), "ci95": f"{r.ci_low:.2f}-{r.ci_high:.2f}",
+         "per_seed": " ".join(f"{rate:.2f}" for rate in r.seed_rates)}
+        for r in rows
+    ]  # fmt: skip
+    files = ", ".join(f"{kind.upper()} `{path}`" for kind, path in paths.items())
+    return "\n".join([
+        f"# {title}", "", f"study `{study_id}`; {files}", "",
+        f"![{title}]({data_uri(png)})", "", *(_table(table) if table else ["No point yet."]),
     ])  # fmt: skip
 
 

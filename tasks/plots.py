@@ -1,4 +1,5 @@
-"""The figures people look at: registry rows (training checkpoints, evaluations) -> PNG bytes.
+"""The figures people look at: registry rows (training checkpoints, evaluations, studies) -> PNG
+(and a study's SVG) bytes.
 
 One module for every plot the flows publish as artifacts and `humanego report` embeds. Figures
 are drawn on matplotlib's Agg canvas without pyplot: no display, no global figure state, so
@@ -18,6 +19,7 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
     from storage.registry.models import Evaluation
+    from tasks.study import StudyRow
 
 # A checkpoint row holds the policy's metrics twice: sampled from noise, and as its plan
 # (x0 = 0, what the robot executes); the two share a panel.
@@ -93,6 +95,48 @@ def success_png(evaluations: Sequence[Evaluation]) -> bytes:
     return _png(fig)
 
 
+def study_plots(rows: Sequence[StudyRow], title: str) -> tuple[bytes, bytes]:
+    """A study's success rate per point with its 95% Wilson interval (trials pooled over the
+    training seeds, each seed's own rate a small dot beside it), as PNG and SVG: against minutes
+    when every point has an x (data efficiency), else a panel per group, with the nominal
+    condition's rate as a dashed line in a conditions study."""
+    from matplotlib.figure import Figure
+
+    groups = list(dict.fromkeys(r.group for r in rows))
+    numeric = all(r.x is not None for r in rows)
+    sizes = [1] if numeric else [sum(r.group == g for r in rows) for g in groups]
+    fig = Figure(figsize=(max(5.0, 1.1 * sum(sizes) + 2), 4), layout="constrained")
+    axes = fig.subplots(1, len(sizes), sharey=True, squeeze=False, width_ratios=sizes).ravel()
+    for ax, group in zip(axes, [None] if numeric else groups, strict=True):
+        shown = [r for r in rows if group is None or r.group == group]
+        x = [r.x if numeric else i for i, r in enumerate(shown)]
+        rate = [r.success_rate for r in shown]
+        # max: a Wilson bound at 0 or 1 can miss the rate by a rounding error of the wrong sign
+        error = [[max(0.0, r.success_rate - r.ci_low) for r in shown],
+                 [max(0.0, r.ci_high - r.success_rate) for r in shown]]  # fmt: skip
+        ax.errorbar(x, rate, yerr=error, fmt="o-" if numeric else "o", color="#1f77b4",
+                    capsize=4, label="pooled over training seeds")  # fmt: skip
+        offset = 0.0 if numeric else 0.15
+        seeds = [(xi + offset, s) for xi, r in zip(x, shown, strict=True) for s in r.seed_rates]
+        if any(len(r.seed_rates) > 1 for r in shown):
+            ax.plot(*zip(*seeds, strict=True), ".", color="#7f7f7f", label="one training seed")
+        nominal = [r for r in shown if r.group == "condition" and r.label == "nominal"]
+        if nominal:
+            ax.axhline(nominal[0].success_rate, ls="--", color="#7f7f7f", label="nominal")
+        ax.set(ylim=(-0.02, 1.02), xticks=x)
+        if numeric:
+            ax.set_xlabel("minutes of human demonstration")
+        else:
+            ax.set_title(group, fontsize=10)
+            ax.set_xticklabels([f"{r.label}\n({r.successes}/{r.trials})" for r in shown],
+                               fontsize=8, rotation=20)  # fmt: skip
+        ax.grid(axis="y", alpha=0.3)
+    axes[0].set_ylabel("success rate (95% Wilson interval)")
+    axes[0].legend(fontsize=8, loc="best")
+    fig.suptitle(title, fontsize=11)
+    return _png(fig), _save(fig, "svg")
+
+
 def _plotted(rows: Sequence[dict], key: str) -> bool:
     return key not in COUNTERS and any(math.isfinite(_number(r.get(key))) for r in rows)
 
@@ -107,9 +151,13 @@ def _number(value: object) -> float:
 
 
 def _png(fig: Figure) -> bytes:
+    return _save(fig, "png")
+
+
+def _save(fig: Figure, format: str) -> bytes:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
 
     FigureCanvasAgg(fig)  # Agg, whatever backend the process chose
     buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=DPI)
+    fig.savefig(buffer, format=format, dpi=DPI)
     return buffer.getvalue()

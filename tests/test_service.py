@@ -26,7 +26,15 @@ from prefect.deployments import run_deployment
 from prefect.settings import PREFECT_API_URL, temporary_settings
 from prefect.utilities.callables import parameter_schema
 
-from flows.deployments import EVALUATE, INGEST, NIGHTLY, PREPROCESS, TRAIN, build_deployments
+from flows.deployments import (
+    EVALUATE,
+    INGEST,
+    NIGHTLY,
+    PREPROCESS,
+    STUDIES,
+    TRAIN,
+    build_deployments,
+)
 from flows.evaluate import evaluate
 from flows.preprocess import preprocess
 from flows.retrain import retrain_and_evaluate
@@ -189,7 +197,7 @@ def test_watcher_starts_one_ingest_per_batch_of_complete_uploads(tmp_path: Path)
 def test_deployments_have_typed_parameter_forms() -> None:
     deployments = {d.name: d for d in build_deployments(ServiceSettings())}
     names = {f"{d.flow_name}/{d.name}" for d in deployments.values()}
-    assert names == {INGEST, PREPROCESS, TRAIN, EVALUATE, NIGHTLY}
+    assert names == {INGEST, PREPROCESS, TRAIN, EVALUATE, NIGHTLY, *STUDIES}
     assert deployments["ingest"].parameters == {"preprocess_after": True}
     # The forms are the same parameter models that `--set` fills on the command line.
     form = parameter_schema(preprocess.fn).model_dump()

@@ -2,7 +2,7 @@
 
 Importing a module registers its subcommands on `app` (flows/cli/app.py): bench; evaluate, evals,
 probe; export; ingest, recordings; preprocess, datasets; report; serve, watch, server; synth,
-preview; train, runs.
+preview; study; train, runs.
 """
 
 import atexit
@@ -25,6 +25,7 @@ from flows.cli import (  # noqa: E402, F401
     preprocess,
     report,
     serve,
+    study,
     synth,
     train,
 )

@@ -33,7 +33,7 @@ SQLITE_BUSY_TIMEOUT_S = 60.0
 _MIGRATION_LOCK_KEY = 0x48756D45  # any constant shared by every process of this service
 # The newest migration (tests check it is alembic's head). A database already there opens with
 # one query and without importing alembic, which costs more than the rest of a list command.
-HEAD_REVISION = "0006_evaluation_settings"
+HEAD_REVISION = "0007_studies"
 
 
 def normalise_url(url: str) -> str:

@@ -12,7 +12,7 @@ from __future__ import annotations
 from datetime import UTC, datetime
 from typing import Literal
 
-from sqlalchemy import JSON, CheckConstraint, DateTime, Dialect, String, Text
+from sqlalchemy import JSON, CheckConstraint, DateTime, Dialect, ForeignKey, String, Text
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 from sqlalchemy.types import TypeDecorator
 
@@ -207,4 +207,45 @@ class BestRun(Base):
     run_id: Mapped[str] = mapped_column(String(64))
     success_rate: Mapped[float]  # mean over the evaluated conditions
     evaluation_ids: Mapped[list[str]] = mapped_column(JSON)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utc_now)
+
+
+class Study(Base):
+    """One study (data efficiency, ablation, conditions): its parameters and where its plot and
+    CSV are. The id is a hash of kind and parameters, so rerunning a study resumes it."""
+
+    __tablename__ = "studies"
+    __table_args__ = (
+        CheckConstraint("status IN ('running', 'completed', 'failed')", name="ck_studies_status"),
+    )
+
+    id: Mapped[str] = mapped_column(String(128), primary_key=True)
+    kind: Mapped[str] = mapped_column(String(32))  # data-efficiency | ablation | conditions
+    task: Mapped[str] = mapped_column(String(128))
+    params: Mapped[dict] = mapped_column(JSON)
+    status: Mapped[str] = mapped_column(String(16))
+    out_dir: Mapped[str] = mapped_column(Text)  # plot (PNG, SVG) and CSV
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utc_now)
+    updated_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utc_now)
+
+
+class StudyPoint(Base):
+    """One point of a study: a training run (or the run under study) and its evaluation.
+
+    `key` hashes everything the point trains and evaluates on (dataset, resolved policy config,
+    evaluation settings), so a point of any study with the same key is the same experiment: a
+    resumed or overlapping study reuses its run and evaluation instead of redoing them.
+    """
+
+    __tablename__ = "study_points"
+
+    study_id: Mapped[str] = mapped_column(ForeignKey("studies.id"), primary_key=True)
+    key: Mapped[str] = mapped_column(String(64), primary_key=True, index=True)
+    group: Mapped[str] = mapped_column(String(64))  # the plot's panel: minutes, auxiliary, ...
+    label: Mapped[str] = mapped_column(String(128))  # "4 min", "ICT only", "lighting"
+    x: Mapped[float | None]  # minutes of demonstration (data efficiency)
+    seed: Mapped[int | None]  # training seed
+    dataset_id: Mapped[str | None] = mapped_column(String(128))
+    run_id: Mapped[str] = mapped_column(String(64))
+    evaluation_id: Mapped[str | None] = mapped_column(String(64))  # None: not evaluated yet
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utc_now)
