@@ -182,9 +182,8 @@ class RunningStats:
         sample = np.concatenate(self.sample) if self.sample else np.full((1, *self.shape), np.nan)
         with warnings.catch_warnings():  # all-NaN columns (never-valid elements) are expected
             warnings.simplefilter("ignore", RuntimeWarning)
-            qs = {
-                f"q{round(q * 100):02d}": np.nanquantile(sample, q, axis=0) for q in self.quantiles
-            }
+            values = np.nanquantile(sample, self.quantiles, axis=0)  # one pass for all
+            qs = {f"q{round(q * 100):02d}": v for q, v in zip(self.quantiles, values, strict=True)}
         out = {
             "mean": mean,
             "std": std,

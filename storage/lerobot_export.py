@@ -57,7 +57,7 @@ DATA_PATH = "data/" + CHUNK_FILE
 EPISODES_PATH = "meta/episodes/" + CHUNK_FILE
 QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)  # LeRobot's DEFAULT_QUANTILES
 IMAGE_KEY = "observation.images.policy"
-IMAGE_STATS_STRIDE = 5  # every 5th frame, at a quarter of its size, gives the image statistics
+IMAGE_STATS_STRIDE = 5  # every 5th frame, at an eighth of its size, gives the image statistics
 MAX_STATS_SAMPLE_ROWS = 100_000
 
 ENTITY_SLOTS = ["left_hand", "right_hand", "anchor"] + [
@@ -179,7 +179,7 @@ def _numpy(column: pa.ChunkedArray, n: int) -> np.ndarray:
 
 
 def _image_pixels(column: pa.ChunkedArray) -> tuple[np.ndarray, np.ndarray]:
-    """RGB values in [0, 1] of every IMAGE_STATS_STRIDE-th image at a quarter of its size
+    """RGB values in [0, 1] of every IMAGE_STATS_STRIDE-th image at an eighth of its size
     (LeRobot samples and downsizes too), as rows (pixels, 3), and their validity."""
     jpegs = pc.struct_field(column, "bytes")
     pixels = []
@@ -188,7 +188,7 @@ def _image_pixels(column: pa.ChunkedArray) -> tuple[np.ndarray, np.ndarray]:
         image = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR_RGB)
         if image is None:
             raise HumanEgoError(f"column 'observation.image': row {i}: not a decodable JPEG")
-        pixels.append(image[::4, ::4].reshape(-1, 3) / 255.0)
+        pixels.append(image[::8, ::8].reshape(-1, 3) / 255.0)
     rows = np.concatenate(pixels)
     return rows, np.ones_like(rows, bool)
 
