@@ -4,7 +4,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
-scripts/lerobot_venv.sh  # the LeRobot round-trip test's own environment (its pins clash with ours)
+# The LeRobot round-trip test's own environment (its pins clash with ours); without it that
+# one test skips, saying why.
+scripts/lerobot_venv.sh || echo "test: no .venv-lerobot; the LeRobot round-trip test will skip"
 export MUJOCO_GL=egl PYOPENGL_PLATFORM=egl PREFECT_SERVER_ANALYTICS_ENABLED=false
 .venv/bin/ruff check .
 .venv/bin/ruff format --check .

@@ -6,7 +6,6 @@ from __future__ import annotations
 import io
 import json
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -203,7 +202,3 @@ def test_export_command_refuses_an_unknown_id_or_a_non_empty_folder_in_one_line(
     )
     assert done.exit_code == 0, done.output
     assert done.stdout.strip() == str(empty) and (empty / "meta" / "info.json").is_file()
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(pytest.main([__file__, "-v"]))
