@@ -21,7 +21,7 @@ def export_command(
     out: Path = typer.Option(..., "--out", help="a new (or empty) folder to write it into"),
 ) -> None:
     """Write a dataset in another library's layout: `lerobot` is LeRobot's v3.0 dataset, which
-    `LeRobotDataset(repo_id, root=DIR)` opens (README.md, Export)."""
+    `LeRobotDataset(repo_id, root=DIR)` opens (README.md says what it holds)."""
     from tqdm import tqdm
 
     from storage.datasets import open_registered_dataset
