@@ -220,11 +220,11 @@ def _episode_table(
 
 
 def export_order(dataset: Dataset) -> list[int]:
-    """Our episode indices in export order: training episodes first, then validation ones."""
+    """Our episode indices in export order: training episodes first, then validation ones
+    (each split contiguous, as `splits` needs); our order within a split."""
     episodes = dataset.episodes.to_pydict()
-    order = sorted(
-        range(len(episodes["episode_index"])), key=lambda row: episodes["split"][row] != "train"
-    )
+    split = episodes["split"]
+    order = sorted(range(len(split)), key=lambda row: (split[row] != "train", split[row]))
     return [episodes["episode_index"][row] for row in order]
 
 
