@@ -15,7 +15,6 @@ only evaluated. A progress artifact counts the finished points; the last task wr
 
 from __future__ import annotations
 
-import itertools
 from pathlib import Path
 from uuid import UUID
 
@@ -113,13 +112,10 @@ def registered_demonstrations_task(task_name: str, seed: int) -> list[tuple[str,
     with Registry.from_settings(get_settings()) as registry:
         rows = registry.recordings(task=task_name, status="accepted")
     by_name = {r.original_name: r for r in rows}
-    found = []
-    for index in itertools.count():
-        row = by_name.get(episode_name(task_name, seed, index))
-        if row is None or row.duration_s is None:
-            return found
-        found.append((row.id, row.duration_s))
-    raise AssertionError("unreachable")
+    found: list[tuple[str, float]] = []
+    while (row := by_name.get(episode_name(task_name, seed, len(found)))) is not None:
+        found.append((row.id, row.duration_s or 0.0))
+    return found
 
 
 @task(name="synthesise-demonstration", cache_policy=NO_CACHE,
@@ -156,11 +152,17 @@ def minutes_dataset(
             task_name, source.seed, indices, unmapped(inbox), unmapped(source.synth)
         ).result()
         if not ingest(inbox=inbox).accepted:
-            raise HumanEgoError(f"study: no synthetic upload of {task_name} was accepted")
+            name = episode_name(task_name, source.seed, len(found))
+            raise HumanEgoError(f"study: upload {name} was not accepted (`humanego recordings`)")
     count = episodes_for(durations, minutes)
     built = preprocess(recording_ids=[rid for rid, _ in found[:count]], params=params)
     if built.dataset_id is None:
         raise HumanEgoError(f"study: {minutes:g} min of {task_name}: {built.failures}")
+    if built.failures:  # a study of hours goes on; its dataset is that much shorter
+        get_run_logger().warning(
+            "%g min: %d recording(s) left out of %s: %s", minutes, len(built.failures),
+            built.dataset_id, built.failures,
+        )  # fmt: skip
     return built.dataset_id
 
 
@@ -213,6 +215,12 @@ def open_study_task(kind: str, task_name: str, params: dict) -> str:
     return sid
 
 
+@task(name="fail-study", cache_policy=NO_CACHE)
+def fail_study_task(sid: str, error: str) -> None:
+    with Registry.from_settings(get_settings()) as registry:
+        finish_study(registry, sid, error)
+
+
 @task(name="publish-study", cache_policy=NO_CACHE)
 def publish_study_task(sid: str, title: str, reused: int) -> StudySummary:
     """The plot (PNG, SVG), the CSV and the markdown artifact of the study's points."""
@@ -249,6 +257,21 @@ def run_study(
     progress: UUID = create_progress_artifact(
         0.0, key=artifact_key("study-progress", sid), description=f"{title}: points done"
     )
+    try:
+        reused = run_points(sid, plans, progress, evaluation, training, run_id, task_name)
+    except Exception as error:  # a kill cannot be caught: its study stays "running"
+        fail_study_task(sid, f"{type(error).__name__}: {error}")
+        raise
+    summary = publish_study_task(sid, title, reused)
+    get_run_logger().info("study %s: %d points (%d reused)", sid, summary.points, reused)
+    return summary
+
+
+def run_points(
+    sid: str, plans: list[PointPlan], progress: UUID, evaluation: EvalParams,
+    training: Training | None, run_id: str | None, task_name: str,
+) -> int:  # fmt: skip
+    """Every point in order; how many were reused."""
     datasets: dict[float, str] = {}  # minutes -> dataset id
     reused = 0
     for done, plan in enumerate(tqdm(plans, desc=sid, unit="point", disable=None), start=1):
@@ -267,9 +290,7 @@ def run_study(
         key = point_key(dataset_id, run_id, config, params.model_dump(mode="json"))
         reused += run_point(sid, plan, key, dataset_id, run_id, train_args, params)
         update_progress_artifact(progress, 100.0 * done / len(plans))
-    summary = publish_study_task(sid, title, reused)
-    get_run_logger().info("study %s: %d points (%d reused)", sid, summary.points, reused)
-    return summary
+    return reused
 
 
 def _evaluation(task_name: str, evaluation: EvalParams | None) -> EvalParams:
@@ -304,7 +325,7 @@ def data_efficiency_study(
     params = {"minutes": sorted(minutes), "seeds": seeds,
               "training": training.model_dump(mode="json"),
               "evaluation": evaluation.model_dump(mode="json")}  # fmt: skip
-    title = f"Data efficiency: {task}, {seeds} training seed(s), {_trials(evaluation)}"
+    title = f"Data efficiency: {task}\n{seeds} training seed(s), {_trials(evaluation)}"
     plans = data_efficiency_plan(minutes, seeds)
     return run_study("data-efficiency", task, params, plans, title, evaluation, training)
 
@@ -326,7 +347,7 @@ def ablation_study(
     params = {"representation_minutes": representation_minutes, "seeds": seeds,
               "auxiliary_minutes": auxiliary_minutes, "training": training.model_dump(mode="json"),
               "evaluation": evaluation.model_dump(mode="json")}  # fmt: skip
-    title = f"Ablations: {task}, {seeds} training seed(s), {_trials(evaluation)}"
+    title = f"Ablations: {task}\n{seeds} training seed(s), {_trials(evaluation)}"
     plans = ablation_plan(representation_minutes, auxiliary_minutes, seeds)
     return run_study("ablation", task, params, plans, title, evaluation, training)
 
@@ -339,6 +360,6 @@ def conditions_study(run_id: str, evaluation: EvalParams | None = None) -> Study
         task_name = registered_dataset(registry, training_run(registry, run_id).dataset_id).task
     evaluation = _evaluation(task_name, evaluation)
     params = {"run_id": run_id, "evaluation": evaluation.model_dump(mode="json")}
-    title = f"Conditions: {run_id} on {task_name}, {_trials(evaluation)}"
+    title = f"Conditions: {run_id} on {task_name}\n{_trials(evaluation)}"
     plans = conditions_plan(get_task(task_name).conditions)
     return run_study("conditions", task_name, params, plans, title, evaluation, run_id=run_id)

@@ -97,10 +97,11 @@ def study_markdown(
          "per_seed": " ".join(f"{rate:.2f}" for rate in r.seed_rates)}
         for r in rows
     ]  # fmt: skip
+    heading, _, subtitle = title.partition("\n")  # the plot's title: its second line is small
     files = ", ".join(f"{kind.upper()} `{path}`" for kind, path in paths.items())
     return "\n".join([
-        f"# {title}", "", f"study `{study_id}`; {files}", "",
-        f"![{title}]({data_uri(png)})", "", *(_table(table) if table else ["No point yet."]),
+        f"# {heading}", "", f"{subtitle}; study `{study_id}`; {files}", "",
+        f"![{heading}]({data_uri(png)})", "", *(_table(table) if table else ["No point yet."]),
     ])  # fmt: skip
 
 

@@ -114,16 +114,19 @@ def study_plots(rows: Sequence[StudyRow], title: str) -> tuple[bytes, bytes]:
         # max: a Wilson bound at 0 or 1 can miss the rate by a rounding error of the wrong sign
         error = [[max(0.0, r.success_rate - r.ci_low) for r in shown],
                  [max(0.0, r.ci_high - r.success_rate) for r in shown]]  # fmt: skip
+        several = any(len(r.seed_rates) > 1 for r in shown)
+        label = "pooled over training seeds" if several else "success"
         ax.errorbar(x, rate, yerr=error, fmt="o-" if numeric else "o", color="#1f77b4",
-                    capsize=4, label="pooled over training seeds")  # fmt: skip
-        offset = 0.0 if numeric else 0.15
-        seeds = [(xi + offset, s) for xi, r in zip(x, shown, strict=True) for s in r.seed_rates]
-        if any(len(r.seed_rates) > 1 for r in shown):
+                    capsize=4, label=label)  # fmt: skip
+        if several:
+            offset = 0.0 if numeric else 0.15
+            seeds = [(xi + offset, s) for xi, r in zip(x, shown, strict=True) for s in r.seed_rates]
             ax.plot(*zip(*seeds, strict=True), ".", color="#7f7f7f", label="one training seed")
         nominal = [r for r in shown if r.group == "condition" and r.label == "nominal"]
         if nominal:
             ax.axhline(nominal[0].success_rate, ls="--", color="#7f7f7f", label="nominal")
         ax.set(ylim=(-0.02, 1.02), xticks=x)
+        ax.margins(x=0.08 if numeric else 0.15)
         if numeric:
             ax.set_xlabel("minutes of human demonstration")
         else:
@@ -133,7 +136,7 @@ def study_plots(rows: Sequence[StudyRow], title: str) -> tuple[bytes, bytes]:
         ax.grid(axis="y", alpha=0.3)
     axes[0].set_ylabel("success rate (95% Wilson interval)")
     axes[0].legend(fontsize=8, loc="best")
-    fig.suptitle(title, fontsize=11)
+    fig.suptitle(title, fontsize=10)
     return _png(fig), _save(fig, "svg")
 
 

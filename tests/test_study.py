@@ -4,6 +4,7 @@ its finished points."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import os
@@ -15,16 +16,23 @@ from pathlib import Path
 
 import pytest
 from PIL import Image
+from prefect.deployments import run_deployment
+from prefect.settings import PREFECT_API_URL, temporary_settings
 from sqlalchemy import select
 from typer.testing import CliRunner
 
 import flows.study
 from flows.cli import app
+from flows.deployments import STUDIES, TRAIN
+from sim_eval.tasks import get_task
+from storage.datasets import open_dataset, register_dataset
+from storage.evaluations import evaluations
 from storage.registry import Registry
-from storage.registry.models import Evaluation, StudyPoint
+from storage.registry.models import Evaluation, Study, StudyPoint
 from storage.settings import Settings
 from storage.studies import study_points
 from storage.training_runs import training_runs
+from tasks.artifacts import artifact_key
 from tasks.plots import study_plots
 from tasks.policy.config import resolve_config
 from tasks.study import (
@@ -37,14 +45,16 @@ from tasks.study import (
     rows_csv,
     summarise,
 )
+from tests.fixtures.browser import chromium
 from tests.test_policy_cli import TINY
+from tests.test_service import Service
+from tests.test_service import service as service_fixture  # noqa: F401 (pytest finds it)
 
-# Trials of a simulated second with a 4-step policy; the fewest minutes that give a dataset with
-# a validation recording (two synthetic uploads of about 21 s) and one more.
-FAST = [
-    *(a for s in TINY for a in ("--set", s)),
-    *("--trials", "1", "--eval-set", "env.max_episode_s=1.0", "--synth-set", "render_size=256"),
-]
+# Trials of a simulated second with a 4-step policy, on quicker renders of the synthetic uploads.
+# `--minutes 0.7,1` are two and three uploads of about 21 s: the fewest that give a dataset a
+# validation recording, and one more.
+EVAL_FAST = ["--trials", "1", "--eval-set", "env.max_episode_s=1.0"]
+FAST = [*(a for s in TINY for a in ("--set", s)), *EVAL_FAST, "--synth-set", "render_size=256"]
 
 
 def _evaluation(eid: str, successes: int, trials: int) -> Evaluation:
@@ -238,3 +248,97 @@ def test_the_issue_study_killed_after_its_first_point_resumes_with_that_points_r
     table = _csv(resumed.stdout.strip().splitlines()[-1])
     assert [r["label"] for r in table] == ["2 min", "4 min"]
     subprocess.run([HUMANEGO, "server", "stop"], env=env, timeout=120)
+
+
+def test_a_conditions_study_evaluates_a_run_in_every_condition_nominal_first_and_reruns_free(
+    prefect_harness: None, data_settings: Settings, small_dataset: Path
+) -> None:
+    dataset = open_dataset(small_dataset)
+    with Registry.from_settings(data_settings) as registry:
+        register_dataset(registry, dataset)
+    trained = CliRunner().invoke(
+        app, ["train", "--dataset", dataset.info.id, *(a for s in TINY for a in ("--set", s))]
+    )
+    assert trained.exit_code == 0, trained.output
+    run_id = trained.stdout.split()[1].rstrip(":")
+    args = ["study", "conditions", "--run", run_id, *EVAL_FAST]
+    studied = CliRunner().invoke(app, args)
+    assert studied.exit_code == 0, studied.output
+    conditions = get_task("serve_bread").conditions
+    assert f"{len(conditions)} points (0 reused)" in studied.stdout
+    table = _csv(studied.stdout.strip().splitlines()[-1])
+    assert [r["label"] for r in table] == ["nominal", *(c for c in conditions if c != "nominal")]
+    with Registry.from_settings(data_settings) as registry:
+        evaluated = {(e.run_id, e.condition) for e in evaluations(registry)}
+    assert evaluated == {(run_id, c) for c in conditions}
+    again = CliRunner().invoke(app, args)
+    assert again.exit_code == 0 and f"{len(conditions)} points ({len(conditions)} reused)" in (
+        again.stdout
+    )
+
+
+@pytest.mark.slow
+def test_an_ablation_study_trains_each_variant_once_and_shares_the_full_model_between_studies(
+    prefect_harness: None, data_settings: Settings
+) -> None:
+    """At equal minutes "image + ICT" and "all three" are the same experiment: one training."""
+    args = ["study", "ablation", "--task", "serve_bread", "--representation-minutes", "0.7",
+            "--auxiliary-minutes", "0.7", *FAST]  # fmt: skip
+    studied = CliRunner().invoke(app, args)
+    assert studied.exit_code == 0, studied.output
+    assert "8 points (1 reused)" in studied.stdout
+    runs = _runs(data_settings)
+    assert len(runs) == 7
+    with Registry.from_settings(data_settings) as registry:
+        configs = {r.id: r.config["model"] for r in training_runs(registry)}
+    heads = sorted((m["use_image"], m["use_ict"], m["object_motion"], m["trace_2d"],
+                    m["latent_consistency"]) for m in configs.values())  # fmt: skip
+    assert heads == sorted([(True, False, True, True, True), (False, True, True, True, True),
+                            (True, True, True, True, True), (True, True, False, False, False),
+                            (True, True, True, False, False), (True, True, False, True, False),
+                            (True, True, False, False, True)])  # fmt: skip
+
+
+@pytest.mark.slow
+def test_the_dashboard_lists_the_study_deployments_and_shows_a_studys_plot_artifact(
+    service: Service, small_dataset: Path, tmp_path: Path
+) -> None:
+    """A conditions study run from its deployment on the real service, then seen in the UI."""
+    dataset = open_dataset(small_dataset)
+    with Registry(f"sqlite:///{service.data_dir / 'registry.db'}") as registry:
+        register_dataset(registry, dataset)
+    service.start()
+    with temporary_settings({PREFECT_API_URL: service.api}):
+        trained = run_deployment(
+            TRAIN, parameters={"dataset_id": dataset.info.id, "overrides": TINY}, timeout=900
+        )
+        assert trained.state is not None and trained.state.is_completed(), trained.state
+        with Registry(f"sqlite:///{service.data_dir / 'registry.db'}") as registry:
+            (run,) = training_runs(registry)
+        evaluation = {"trials": 1, "env": {"max_episode_s": 1.0}}
+        studied = run_deployment(
+            STUDIES[2], parameters={"run_id": run.id, "evaluation": evaluation}, timeout=900
+        )
+        assert studied.state is not None and studied.state.is_completed(), studied.state
+    registry = Registry(f"sqlite:///{service.data_dir / 'registry.db'}")
+    with registry, registry.transaction() as session:
+        (study_id,) = session.scalars(select(Study.id))
+    with chromium(tmp_path / "chromium-profile") as (sync_api, browser):
+        sync_api.expect.set_options(timeout=120_000)  # the UI loads slowly on two busy cores
+        ui = f"http://127.0.0.1:{service.port}"
+        page = browser.new_page()
+        page.set_viewport_size({"width": 1800, "height": 1000})
+        page.set_default_timeout(120_000)
+        page.goto(f"{ui}/deployments")
+        with contextlib.suppress(sync_api.TimeoutError):  # "Join the Prefect Community"
+            page.get_by_role("button", name="Skip").click(timeout=30_000)  # first visit only
+        for name in ("data-efficiency", "ablation", "conditions"):
+            sync_api.expect(page.get_by_role("link", name=name, exact=True).first).to_be_visible()
+        page.goto(f"{ui}/artifacts/key/{artifact_key('study', study_id)}")
+        sync_api.expect(page.get_by_role("heading", name=f"Conditions: {run.id}")).to_be_visible()
+        plot = page.locator("img[src^='data:image/png']").first
+        sync_api.expect(plot).to_be_visible()
+        assert plot.evaluate("img => img.complete && img.naturalWidth > 0")
+        page.screenshot(path=str(tmp_path / "study.png"), full_page=True)
+    assert (tmp_path / "study.png").stat().st_size > 10_000
+    service.stop()
