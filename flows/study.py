@@ -75,7 +75,8 @@ STUDIES = "studies"  # <data_dir>/studies/<study id>/ and the synthetic uploads'
 
 class Demonstrations(BaseModel):
     """Where a study's minutes come from: the uploads `humanego synth --seed SEED` writes
-    (synth_<task>_s<SEED>_e<i>, in that order), synthesised where the registry lacks them."""
+    (synth_<task>_s<SEED>_e<i>, in that order), synthesised where the registry lacks them. The
+    names key the stream: an upload registered under one is reused whatever `synth` made it."""
 
     seed: int = 0
     synth: SynthParams = Field(default_factory=SynthParams)
@@ -130,6 +131,8 @@ def synthesise_task(task_name: str, seed: int, index: int, inbox: str, params: S
     name = episode_name(task_name, seed, index)
     shutil.rmtree(folder / name, ignore_errors=True)
     (folder / f"{name}.done").unlink(missing_ok=True)
+    # sim_eval's writer of one complete upload (a hidden folder renamed into place, then its
+    # .done marker): private there, used here rather than copied.
     return str(_generate_one(task_name, seed, index, folder, params))
 
 

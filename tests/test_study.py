@@ -195,12 +195,18 @@ def test_a_killed_data_efficiency_study_resumes_without_retraining_its_finished_
     assert len(trained) == 2
 
 
-def test_a_study_with_an_unknown_condition_or_config_key_is_one_error_line(data_settings):
-    for bad in (["--eval-set", "condition=fog"], ["--set", "nope=1"]):
-        result = CliRunner().invoke(app, ["study", "data-efficiency", "--minutes", "1", *bad])
+def test_bad_study_input_is_one_error_line_before_any_work(data_settings: Settings) -> None:
+    cases = {
+        ("--eval-set", "condition=fog"): "error: unknown condition 'fog': expected one of nominal",
+        ("--set", "nope=1"): "error: --set nope: unknown key; known keys: profile",
+        ("--minutes", "4,x"): "error: --minutes 4,x: expected positive numbers separated by commas",
+    }
+    for bad, message in cases.items():
+        result = CliRunner().invoke(app, ["study", "data-efficiency", *bad])
         assert result.exit_code == 1
         (line,) = result.stderr.strip().splitlines()
-        assert line.startswith("error: ")
+        assert line.startswith(message)
+    assert _runs(data_settings) == []
 
 
 HUMANEGO = str(Path(sys.executable).parent / "humanego")

@@ -57,18 +57,24 @@ def _minutes(raw: str) -> list[float]:
     return minutes
 
 
-def _evaluation(trials: int | None, overrides: list[str]):
+def _evaluation(task: str | None, trials: int | None, overrides: list[str]):
+    """The trials' parameters; a bad key, condition or task fails here, before Prefect starts."""
     from schemas.overrides import apply_overrides
-    from sim_eval.evaluate import EvalParams
+    from sim_eval.evaluate import EvalParams, evaluation_task
 
-    return apply_overrides(EvalParams(**({"trials": trials} if trials else {})), overrides)
+    params = apply_overrides(EvalParams(**({"trials": trials} if trials else {})), overrides)
+    if task is not None:
+        evaluation_task(params.model_copy(update={"task": task}))
+    return params
 
 
 def _training(profile: str, overrides: list[str], synth_seed: int, synth_overrides: list[str]):
     from flows.study import Demonstrations, Training
     from schemas.overrides import apply_overrides
     from sim_eval.synth import SynthParams
+    from tasks.policy.config import resolve_config
 
+    resolve_config(profile, overrides)  # a bad key or value fails here, in one line
     synth = apply_overrides(SynthParams(), synth_overrides)
     return Training(profile=profile, overrides=overrides,
                     demonstrations=Demonstrations(seed=synth_seed, synth=synth))  # fmt: skip
@@ -120,7 +126,7 @@ def data_efficiency_command(
 
     _run(data_efficiency_study, task=task, minutes=_minutes(minutes), seeds=seeds,
          training=_training(profile, overrides, synth_seed, synth_overrides),
-         evaluation=_evaluation(trials, eval_overrides))  # fmt: skip
+         evaluation=_evaluation(task, trials, eval_overrides))  # fmt: skip
 
 
 @study_app.command("ablation")
@@ -148,7 +154,7 @@ def ablation_command(
     _run(ablation_study, task=task, representation_minutes=representation_minutes,
          auxiliary_minutes=auxiliary_minutes, seeds=seeds,
          training=_training(profile, overrides, synth_seed, synth_overrides),
-         evaluation=_evaluation(trials, eval_overrides))  # fmt: skip
+         evaluation=_evaluation(task, trials, eval_overrides))  # fmt: skip
 
 
 @study_app.command("conditions")
@@ -164,4 +170,4 @@ def conditions_command(
 
     with open_registry() as registry:  # a bad run id fails here, before Prefect starts
         training_run(registry, run)
-    _run(conditions_study, run_id=run, evaluation=_evaluation(trials, eval_overrides))
+    _run(conditions_study, run_id=run, evaluation=_evaluation(None, trials, eval_overrides))
