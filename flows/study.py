@@ -195,8 +195,9 @@ def run_point(
         run_id = found.run_id
     elif train_args is not None:
         run_id = train(**train_args)
-    point = StudyPoint(study_id=sid, key=key, group=plan.group, label=plan.label, x=plan.x,
-                       seed=plan.seed, dataset_id=dataset_id, run_id=run_id,
+    point = StudyPoint(study_id=sid, name=plan.name, key=key, group=plan.group,
+                       label=plan.label, x=plan.x, seed=plan.seed, dataset_id=dataset_id,
+                       run_id=run_id,
                        evaluation_id=None if found is None else found.evaluation_id)  # fmt: skip
     record_point_task(point)  # killed from here on, a rerun keeps the run
     if point.evaluation_id is None:

@@ -100,7 +100,7 @@ def study_points(registry: Registry, study_id: str) -> list[tuple[StudyPoint, Ev
         select(StudyPoint, Evaluation)
         .join(Evaluation, Evaluation.id == StudyPoint.evaluation_id)
         .where(StudyPoint.study_id == study_id)
-        .order_by(StudyPoint.created_at, StudyPoint.key)
+        .order_by(StudyPoint.created_at, StudyPoint.name)
     )
     with registry.transaction() as session:
         return [(p, e) for p, e in session.execute(query)]

@@ -55,6 +55,12 @@ class PointPlan(BaseModel, frozen=True):
     overrides: tuple[str, ...] = ()  # policy config key=value: the variant and the seed
     condition: str = "nominal"
 
+    @property
+    def name(self) -> str:
+        """Its place in the study: two points of a study may be one experiment (one key)."""
+        seed = "" if self.seed is None else f" / seed {self.seed}"
+        return f"{self.group} / {self.label}{seed}"
+
 
 def _seeded(seed: int, overrides: tuple[str, ...]) -> tuple[str, ...]:
     return (*overrides, f"train.seed={seed}")

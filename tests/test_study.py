@@ -65,8 +65,8 @@ def _evaluation(eid: str, successes: int, trials: int) -> Evaluation:
 
 
 def _point(label: str, x: float | None, seed: int, run: str) -> StudyPoint:
-    return StudyPoint(study_id="s", key=f"{label}-{seed}", group="minutes", label=label, x=x,
-                      seed=seed, run_id=run)  # fmt: skip
+    return StudyPoint(study_id="s", name=f"{label}-{seed}", key=f"{label}-{seed}",
+                      group="minutes", label=label, x=x, seed=seed, run_id=run)  # fmt: skip
 
 
 def test_a_data_efficiency_plan_has_every_minutes_and_training_seed_fewest_minutes_first():

@@ -232,15 +232,17 @@ class Study(Base):
 class StudyPoint(Base):
     """One point of a study: a training run (or the run under study) and its evaluation.
 
-    `key` hashes everything the point trains and evaluates on (dataset, resolved policy config,
-    evaluation settings), so a point of any study with the same key is the same experiment: a
-    resumed or overlapping study reuses its run and evaluation instead of redoing them.
+    `name` is its place in the study's plot; `key` hashes everything it trains and evaluates on
+    (dataset, resolved policy config, evaluation settings), so points with the same key, in this
+    study or another, are one experiment: a resumed or overlapping study reuses its run and
+    evaluation instead of redoing them.
     """
 
     __tablename__ = "study_points"
 
     study_id: Mapped[str] = mapped_column(ForeignKey("studies.id"), primary_key=True)
-    key: Mapped[str] = mapped_column(String(64), primary_key=True, index=True)
+    name: Mapped[str] = mapped_column(String(256), primary_key=True)  # group / label / seed
+    key: Mapped[str] = mapped_column(String(64), index=True)
     group: Mapped[str] = mapped_column(String(64))  # the plot's panel: minutes, auxiliary, ...
     label: Mapped[str] = mapped_column(String(128))  # "4 min", "ICT only", "lighting"
     x: Mapped[float | None]  # minutes of demonstration (data efficiency)

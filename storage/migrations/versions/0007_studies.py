@@ -32,7 +32,8 @@ def upgrade() -> None:
     op.create_table(
         "study_points",
         sa.Column("study_id", sa.String(128), sa.ForeignKey("studies.id"), primary_key=True),
-        sa.Column("key", sa.String(64), primary_key=True),
+        sa.Column("name", sa.String(256), primary_key=True),
+        sa.Column("key", sa.String(64), nullable=False),
         sa.Column("group", sa.String(64), nullable=False),
         sa.Column("label", sa.String(128), nullable=False),
         sa.Column("x", sa.Float, nullable=True),
