@@ -14,6 +14,7 @@ import sys
 import time
 from pathlib import Path
 
+import httpx
 import pytest
 from PIL import Image
 from prefect.deployments import run_deployment
@@ -47,8 +48,7 @@ from tasks.study import (
 )
 from tests.fixtures.browser import chromium
 from tests.test_policy_cli import TINY
-from tests.test_service import Service
-from tests.test_service import service as service_fixture  # noqa: F401 (pytest finds it)
+from tests.test_service import Service, service  # noqa: F401 (service: the real one, a fixture)
 
 # Trials of a simulated second with a 4-step policy, on quicker renders of the synthetic uploads.
 # `--minutes 0.7,1` are two and three uploads of about 21 s: the fewest that give a dataset a
@@ -307,31 +307,32 @@ def test_an_ablation_study_trains_each_variant_once_and_shares_the_full_model_be
 
 @pytest.mark.slow
 def test_the_dashboard_lists_the_study_deployments_and_shows_a_studys_plot_artifact(
-    service: Service, small_dataset: Path, tmp_path: Path
+    request: pytest.FixtureRequest, small_dataset: Path, tmp_path: Path
 ) -> None:
     """A conditions study run from its deployment on the real service, then seen in the UI."""
+    served: Service = request.getfixturevalue("service")  # tests/test_service.py's
     dataset = open_dataset(small_dataset)
-    with Registry(f"sqlite:///{service.data_dir / 'registry.db'}") as registry:
+    with Registry(f"sqlite:///{served.data_dir / 'registry.db'}") as registry:
         register_dataset(registry, dataset)
-    service.start()
-    with temporary_settings({PREFECT_API_URL: service.api}):
+    served.start()
+    with temporary_settings({PREFECT_API_URL: served.api}):
         trained = run_deployment(
             TRAIN, parameters={"dataset_id": dataset.info.id, "overrides": TINY}, timeout=900
         )
         assert trained.state is not None and trained.state.is_completed(), trained.state
-        with Registry(f"sqlite:///{service.data_dir / 'registry.db'}") as registry:
+        with Registry(f"sqlite:///{served.data_dir / 'registry.db'}") as registry:
             (run,) = training_runs(registry)
         evaluation = {"trials": 1, "env": {"max_episode_s": 1.0}}
         studied = run_deployment(
             STUDIES[2], parameters={"run_id": run.id, "evaluation": evaluation}, timeout=900
         )
         assert studied.state is not None and studied.state.is_completed(), studied.state
-    registry = Registry(f"sqlite:///{service.data_dir / 'registry.db'}")
+    registry = Registry(f"sqlite:///{served.data_dir / 'registry.db'}")
     with registry, registry.transaction() as session:
         (study_id,) = session.scalars(select(Study.id))
     with chromium(tmp_path / "chromium-profile") as (sync_api, browser):
         sync_api.expect.set_options(timeout=120_000)  # the UI loads slowly on two busy cores
-        ui = f"http://127.0.0.1:{service.port}"
+        ui = f"http://127.0.0.1:{served.port}"
         page = browser.new_page()
         page.set_viewport_size({"width": 1800, "height": 1000})
         page.set_default_timeout(120_000)
@@ -340,11 +341,16 @@ def test_the_dashboard_lists_the_study_deployments_and_shows_a_studys_plot_artif
             page.get_by_role("button", name="Skip").click(timeout=30_000)  # first visit only
         for name in ("data-efficiency", "ablation", "conditions"):
             sync_api.expect(page.get_by_role("link", name=name, exact=True).first).to_be_visible()
-        page.goto(f"{ui}/artifacts/key/{artifact_key('study', study_id)}")
+        (artifact,) = httpx.post(
+            f"{served.api}/artifacts/filter",
+            json={"artifacts": {"key": {"any_": [artifact_key("study", study_id)]}}},
+            timeout=30,
+        ).json()
+        page.goto(f"{ui}/artifacts/artifact/{artifact['id']}")
         sync_api.expect(page.get_by_role("heading", name=f"Conditions: {run.id}")).to_be_visible()
         plot = page.locator("img[src^='data:image/png']").first
         sync_api.expect(plot).to_be_visible()
         assert plot.evaluate("img => img.complete && img.naturalWidth > 0")
         page.screenshot(path=str(tmp_path / "study.png"), full_page=True)
     assert (tmp_path / "study.png").stat().st_size > 10_000
-    service.stop()
+    served.stop()
