@@ -23,7 +23,15 @@ import tomllib
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    SerializerFunctionWrapHandler,
+    ValidationError,
+    model_serializer,
+    model_validator,
+)
 
 from schemas.constants import DEFAULT_TASK
 from schemas.errors import HumanEgoError, UnknownTaskError, first_validation_error
@@ -60,6 +68,9 @@ class TaskSpec(BaseModel):
     description: str
     objects: list[ObjectSpec]
     anchor: str  # the name of the anchor object (the manipulated object; ICT order, 2D trace)
+    # A multi-step task's later anchors, in sub-task order: the active anchor moves from
+    # `anchor` along these as each sub-task ends (tasks/anchor.py; issue 30 item 2).
+    later_anchors: list[str] = Field(default_factory=list)
     arms: list[Literal["left", "right"]]
     # Was the sim_eval scene's name; the simulator now finds a task by `name` (sim_eval.tasks).
     # Kept because the spec is part of the objects and rows artefact keys (tasks/pipeline.py):
@@ -70,11 +81,28 @@ class TaskSpec(BaseModel):
     @model_validator(mode="after")
     def _anchor_is_an_object(self) -> TaskSpec:
         names = [o.name for o in self.objects]
-        if self.anchor not in names:
-            raise ValueError(f"anchor {self.anchor!r} is none of the objects {names}")
+        for anchor in self.anchor_sequence:
+            if anchor not in names:
+                raise ValueError(f"anchor {anchor!r} is none of the objects {names}")
+        if len(set(self.anchor_sequence)) < len(self.anchor_sequence):
+            raise ValueError(f"later_anchors: {self.anchor_sequence} names an object twice")
         if not self.arms:
             raise ValueError("arms: at least one of left, right")
         return self
+
+    @model_serializer(mode="wrap")
+    def _single_anchor_as_before(self, handler: SerializerFunctionWrapHandler) -> dict:
+        """A one-anchor spec serialises without `later_anchors`: the spec is part of cached
+        artefacts' keys (tasks/pipeline.py), which the field must not change."""
+        data = handler(self)
+        if not self.later_anchors:
+            data.pop("later_anchors", None)
+        return data
+
+    @property
+    def anchor_sequence(self) -> list[str]:
+        """The anchors of the task's sub-tasks in order; one for a single-step task."""
+        return [self.anchor, *self.later_anchors]
 
     def object(self, name: str) -> ObjectSpec:
         return next(o for o in self.objects if o.name == name)
@@ -109,7 +137,40 @@ SERVE_BREAD = TaskSpec(
     scene="serve_bread",
 )
 
-_TASK_SPECS: dict[str, TaskSpec] = {spec.name: spec for spec in (SERVE_BREAD,)}
+# Appendix D.2, Downstack Cups: three cups of one shape told apart by colour (issue 30 item 4).
+# The light-blue cup is pushed off the white one onto the dark-blue one, then the white cup is
+# grasped and put on top: the active anchor moves from the light-blue cup to the white one.
+DOWNSTACK_CUPS = TaskSpec(
+    name="downstack_cups",
+    description=(
+        "Push the light-blue cup off the white cup onto the dark-blue cup, then grasp the white"
+        " cup from above and put it on top, forming a three-cup tower on the left."
+    ),
+    objects=[
+        ObjectSpec(
+            name="light_blue_cup",
+            prompt="light blue cup",
+            appearance=AppearanceHint(hsv_low=(92, 70, 175), hsv_high=(112, 210, 255)),
+        ),
+        ObjectSpec(
+            name="white_cup",
+            prompt="white cup",
+            appearance=AppearanceHint(hsv_low=(0, 0, 175), hsv_high=(180, 40, 255)),
+        ),
+        ObjectSpec(
+            name="dark_blue_cup",
+            prompt="dark blue cup",
+            appearance=AppearanceHint(hsv_low=(108, 150, 35), hsv_high=(130, 255, 165)),
+        ),
+    ],
+    anchor="light_blue_cup",
+    later_anchors=["white_cup"],
+    arms=["right"],
+    scene="downstack_cups",
+    max_episode_s=45.0,
+)
+
+_TASK_SPECS: dict[str, TaskSpec] = {spec.name: spec for spec in (SERVE_BREAD, DOWNSTACK_CUPS)}
 assert DEFAULT_TASK in _TASK_SPECS
 
 

@@ -171,6 +171,16 @@ _R_VIEW_RGB = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [-1.0, 0.0, 0.0]])
 
 
 @dataclass(frozen=True)
+class Push:
+    """An object moved by contact, not a grasp: between `t_start_s` and `t_end_s` it slides
+    with the pinch point's horizontal motion (the hand pushing it), then stays."""
+
+    object: str
+    t_start_s: float
+    t_end_s: float
+
+
+@dataclass(frozen=True)
 class Demonstration:
     """One episode's script; query it at any times in seconds from the start."""
 
@@ -189,6 +199,7 @@ class Demonstration:
     # Until the first hand keyframe the resting hand moves with the body (walk-in, sweep).
     T_body_rest: np.ndarray
     mirror_hand: bool = False
+    pushes: tuple[Push, ...] = ()  # objects the hand pushes, in time order
 
     def num_frames(self, fps: float) -> int:
         """Frames a recording of it at `fps` holds: one at t = 0, then one every 1 / fps."""
@@ -280,6 +291,10 @@ class Demonstration:
         final = self.pinch_pose(np.array([self.t_detach_s]))[0][0] @ self.T_pinch_object
         poses[self.held_object][held] = carried[held]
         poses[self.held_object][t >= self.t_detach_s] = final
+        for push in self.pushes:
+            p0 = self.pinch_pose(np.array([push.t_start_s]))[0][0, :2, 3]
+            p = self.pinch_pose(np.clip(t, push.t_start_s, push.t_end_s))[0][:, :2, 3]
+            poses[push.object][:, :2, 3] += p - p0
         return poses
 
 
@@ -487,9 +502,11 @@ def finish_demonstration(
     t_attach_s: float,
     t_detach_s: float,
     tl: TimelineParams,
+    pushes: tuple[Push, ...] = (),
 ) -> Demonstration:
     """End the manipulation with the hand back at rest, hold still (E.2's FINISHED), and add
-    the head's sway and the hand's tremor; `held` rides in the pinch between attach and detach."""
+    the head's sway and the hand's tremor; `held` rides in the pinch between attach and detach,
+    and each of `pushes` slides with the hand."""
     rng, hp = hand.rng, hand.hp
     keys, bounds = head.keys, head.bounds
     t_done = hand.t
@@ -549,6 +566,7 @@ def finish_demonstration(
         sway=sway,
         tremor=tremor,
         T_body_rest=np.eye(4),
+        pushes=pushes,
     )
     # The resting hand's place in the body frame at the start of manipulation (sway included),
     # so that it does not jump when the keyframes take over.
