@@ -71,6 +71,9 @@ class TaskSpec(BaseModel):
     # A multi-step task's later anchors, in sub-task order: the active anchor moves from
     # `anchor` along these as each sub-task ends (tasks/anchor.py; issue 30 item 2).
     later_anchors: list[str] = Field(default_factory=list)
+    # Objects the task moves by contact, not a grasp: latching shoves them with the gripper
+    # (tasks/latching.py's push rule).
+    pushed_objects: list[str] = Field(default_factory=list)
     arms: list[Literal["left", "right"]]
     # Was the sim_eval scene's name; the simulator now finds a task by `name` (sim_eval.tasks).
     # Kept because the spec is part of the objects and rows artefact keys (tasks/pipeline.py):
@@ -81,22 +84,26 @@ class TaskSpec(BaseModel):
     @model_validator(mode="after")
     def _anchor_is_an_object(self) -> TaskSpec:
         names = [o.name for o in self.objects]
-        for anchor in self.anchor_sequence:
+        for anchor in [*self.anchor_sequence, *self.pushed_objects]:
             if anchor not in names:
-                raise ValueError(f"anchor {anchor!r} is none of the objects {names}")
+                raise ValueError(f"object {anchor!r} is none of the objects {names}")
         if len(set(self.anchor_sequence)) < len(self.anchor_sequence):
             raise ValueError(f"later_anchors: {self.anchor_sequence} names an object twice")
         if not self.arms:
             raise ValueError("arms: at least one of left, right")
         return self
 
+    def object_index(self, name: str) -> int:
+        return [o.name for o in self.objects].index(name)
+
     @model_serializer(mode="wrap")
-    def _single_anchor_as_before(self, handler: SerializerFunctionWrapHandler) -> dict:
-        """A one-anchor spec serialises without `later_anchors`: the spec is part of cached
-        artefacts' keys (tasks/pipeline.py), which the field must not change."""
+    def _single_step_as_before(self, handler: SerializerFunctionWrapHandler) -> dict:
+        """A single-step spec serialises without the multi-step fields: the spec is part of
+        cached artefacts' keys (tasks/pipeline.py), which these fields must not change."""
         data = handler(self)
-        if not self.later_anchors:
-            data.pop("later_anchors", None)
+        for key in ("later_anchors", "pushed_objects"):
+            if not getattr(self, key):
+                data.pop(key, None)
         return data
 
     @property
@@ -150,21 +157,28 @@ DOWNSTACK_CUPS = TaskSpec(
         ObjectSpec(
             name="light_blue_cup",
             prompt="light blue cup",
-            appearance=AppearanceHint(hsv_low=(92, 70, 175), hsv_high=(112, 210, 255)),
+            appearance=AppearanceHint(
+                hsv_low=(92, 70, 175), hsv_high=(112, 210, 255), min_area_frac=0.0003
+            ),
         ),
         ObjectSpec(
             name="white_cup",
             prompt="white cup",
-            appearance=AppearanceHint(hsv_low=(0, 0, 175), hsv_high=(180, 40, 255)),
+            appearance=AppearanceHint(
+                hsv_low=(0, 0, 150), hsv_high=(180, 40, 255), min_area_frac=0.0003
+            ),
         ),
         ObjectSpec(
             name="dark_blue_cup",
             prompt="dark blue cup",
-            appearance=AppearanceHint(hsv_low=(108, 150, 35), hsv_high=(130, 255, 165)),
+            appearance=AppearanceHint(
+                hsv_low=(108, 150, 35), hsv_high=(130, 255, 165), min_area_frac=0.0003
+            ),
         ),
     ],
     anchor="light_blue_cup",
     later_anchors=["white_cup"],
+    pushed_objects=["light_blue_cup"],
     arms=["right"],
     scene="downstack_cups",
     max_episode_s=45.0,

@@ -17,7 +17,8 @@ geoms, dilated), inpaint it (`tasks.perception.inpaint`, a background plate from
 frame), draw the virtual gripper and the object keypoints (`tasks.render.render_observation`,
 the renderer of the training images), and build the tokens with `tasks.tokens.build_tokens`
 from FK, the gripper state and the latched object poses (`tasks.latching.Latch`, the one
-latching rule, with the end effector in place of the hand).
+latching rule, with the end effector in place of the hand), the active anchor first
+(`tasks.anchor.ActiveAnchor`, the one anchor rule).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from schemas.constants import HANDS, LEFT, NUM_TRACE_KEYPOINTS, RIGHT
 from schemas.errors import StageError
 from schemas.geometry import invert_T, make_T, transform_points
 from schemas.task_specs import AppearanceHint, TaskSpec
+from tasks.anchor import ActiveAnchor, AnchorParams
 from tasks.latching import Latch, LatchParams
 from tasks.objects import contour_keypoints
 from tasks.perception import Detection, Detector, OrientationEstimator, Segmenter
@@ -97,6 +99,7 @@ class FrontendParams(BaseModel):
     # The training images' look (tasks/visual.py): the same renderer and inpainting settings.
     visual: VisualParams = Field(default_factory=VisualParams)
     latch: LatchParams = Field(default_factory=LatchParams)
+    anchor: AnchorParams = Field(default_factory=AnchorParams)
 
 
 @dataclass(frozen=True)
@@ -182,7 +185,6 @@ class RobotFrontend:
         self.params = params or FrontendParams()
         self.orientation = orientation or PrincipalAxesOrientation()
         self.names = [o.name for o in task_spec.objects]
-        self.anchor = self.names.index(task_spec.anchor)
         self.arm_valid = np.array([hand in task_spec.arms for hand in HANDS])
 
     def start(
@@ -207,7 +209,10 @@ class RobotFrontend:
             )  # fmt: skip
             self.objects.append(lifted)
         T_ref_objects = np.stack([o.T_cam_obj for o in self.objects])
-        self.latch = Latch(T_ref_objects, self.params.latch)
+        pushed = [self.task_spec.object_index(name) for name in self.task_spec.pushed_objects]
+        up = self.T_world_cam[2, :3]  # world z in the camera frame (REF)
+        self.latch = Latch(T_ref_objects, self.params.latch, pushed, up)
+        self.active_anchor = ActiveAnchor(self.task_spec, self.params.anchor)
         self.T_ref_objects = T_ref_objects
         movable = np.logical_or.reduce([o.mask for o in self.objects]) | arm_mask
         movable = cv2.dilate(movable.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
@@ -246,13 +251,14 @@ class RobotFrontend:
         closed = np.asarray(gripper_closed, dtype=bool) & valid
         T_ref_objects = self.latch.update(T_cam_ee, closed, valid)
         self.T_ref_objects = T_ref_objects
+        anchor = self.active_anchor.update(T_ref_objects, self.latch.holder)
         ict, ict_mask = build_tokens(
             T_cam_ee[None],
             valid[None],
             closed[None],
             T_ref_objects[None],
             np.ones((1, len(self.objects)), dtype=bool),
-            self.anchor,
+            anchor,
         )
         keypoints_cam = [
             transform_points(T, o.keypoints_obj)
@@ -265,7 +271,7 @@ class RobotFrontend:
         )  # fmt: skip
         points = np.zeros((1, NUM_TRACE_KEYPOINTS, 3))
         points[0, 0], points[0, 1] = T_cam_ee[LEFT, :3, 3], T_cam_ee[RIGHT, :3, 3]
-        points[0, 2] = T_ref_objects[self.anchor, :3, 3]
+        points[0, 2] = T_ref_objects[anchor, :3, 3]
         height, width = rgb.shape[:2]
         trace_valid = np.array([[valid[LEFT], valid[RIGHT], True]])
         uv, uv_mask = project_keypoints_2d(

@@ -291,6 +291,11 @@ def generate_episode(
         "grasp_ns": [t0_ns + int(demo.t_attach_s * 1e9), t0_ns + int(demo.t_detach_s * 1e9)],
         "noise": p.noise.model_dump(mode="json"),
     }
+    if demo.pushes:  # a multi-step task's pushes: (object, start, end) like grasp_ns
+        scene["push_ns"] = [
+            [push.object, t0_ns + int(push.t_start_s * 1e9), t0_ns + int(push.t_end_s * 1e9)]
+            for push in demo.pushes
+        ]
     write_ground_truth(out_dir, columns, scene)
     return out_dir
 

@@ -20,6 +20,7 @@ from schemas.constants import HANDS, LEFT, MAX_OBJECTS, NUM_TRACE_KEYPOINTS, POS
 from schemas.errors import StageError
 from schemas.geometry import invert_T, pose9_from_T
 from schemas.task_specs import TaskSpec
+from tasks.anchor import active_anchors
 from tasks.decode import FrameArrays, PinholeCamera
 from tasks.latching import LATCHING_VERSION, LatchParams, latch_objects
 from tasks.retarget import RetargetResult
@@ -32,7 +33,7 @@ from tasks.tokens import (
     to_ref,
 )
 
-ROWS_VERSION = f"1.tokens{TOKENS_VERSION}.latching{LATCHING_VERSION}"
+ROWS_VERSION = f"2.tokens{TOKENS_VERSION}.latching{LATCHING_VERSION}"
 
 
 class RowParams(BaseModel, frozen=True):
@@ -70,6 +71,7 @@ class EpisodeRows:
     grasp: np.ndarray  # (n, 2) opening in [0, 1]
     grasp_closed: np.ndarray  # (n, 2)
     T_ref_objects: np.ndarray  # (n, M, 4, 4) task-spec order, latched
+    anchor_index: np.ndarray  # (n,) int8 the active anchor (tasks/anchor.py), task-spec order
 
     @property
     def length(self) -> int:
@@ -98,8 +100,9 @@ def latch_recording(
     T_world_objects: np.ndarray,
     task_spec: TaskSpec,
     params: RowParams,
-) -> np.ndarray:
-    """(N, M, 4, 4) world object poses per frame: the sweep poses, latched from `first_frame` on.
+) -> tuple[np.ndarray, np.ndarray]:
+    """(N, M, 4, 4) world object poses per frame (the sweep poses, latched from `first_frame`
+    on) and (N,) the active anchor per frame (tasks/anchor.py).
 
     One latch runs through the rest of the recording, kept or not, so that an object carried
     across a dropped transition frame or into a later episode is where the hand left it.
@@ -107,16 +110,20 @@ def latch_recording(
     n = len(gripper.valid)
     hand_valid = used_hands(gripper.valid, task_spec)
     closed = gripper.grasp_closed & hand_valid
+    pushed = [task_spec.object_index(name) for name in task_spec.pushed_objects]
     latched = latch_objects(
         gripper.T_world_ee[first_frame:],
         closed[first_frame:],
         hand_valid[first_frame:],
         T_world_objects,
         params.latch,
+        pushed,  # the MPS world frame is gravity-aligned, z up
     )
     poses = np.broadcast_to(T_world_objects, (n, *T_world_objects.shape)).copy()
     poses[first_frame:] = latched.T_ref_objects
-    return poses
+    anchors = np.full(n, task_spec.object_index(task_spec.anchor), np.int8)
+    anchors[first_frame:] = active_anchors(task_spec, latched.T_ref_objects, latched.holder)
+    return poses, anchors
 
 
 def episode_rows(
@@ -126,12 +133,14 @@ def episode_rows(
     camera: PinholeCamera,
     gripper: RetargetResult,
     T_world_objects: np.ndarray,
+    anchors: np.ndarray,
     task_spec: TaskSpec,
 ) -> EpisodeRows:
     """Rows of frames [first_frame, last_frame] (inclusive) of a decoded recording.
 
-    T_world_objects: (N, M, 4, 4) latched object poses of every recording frame
-    (`latch_recording`), in `task_spec.objects` order.
+    T_world_objects: (N, M, 4, 4) latched object poses of every recording frame and anchors
+    (N,) the active anchor of each (`latch_recording`), in `task_spec.objects` order. The
+    active anchor is the ICT's and the object poses' first entity and the 2D trace's target.
     """
     sl = slice(first_frame, last_frame + 1)
     n = last_frame - first_frame + 1
@@ -143,22 +152,22 @@ def episode_rows(
     T_ref_ee = to_ref(T_world_ref, gripper.T_world_ee[sl])
     closed = gripper.grasp_closed[sl] & hand_valid
     T_ref_objects = to_ref(T_world_ref, T_world_objects[sl])  # (n, M, 4, 4)
-    object_valid = np.ones((n, m), bool)
-    names = [o.name for o in task_spec.objects]
-    anchor = names.index(task_spec.anchor)
-    ict, ict_mask = build_tokens(T_ref_ee, hand_valid, closed, T_ref_objects, object_valid, anchor)
+    anchor = np.asarray(anchors[sl], np.int8)
+    ict, ict_mask = _tokens_by_anchor(T_ref_ee, hand_valid, closed, T_ref_objects, anchor)
     action, action_mask = build_actions(T_ref_ee, closed, hand_valid)
 
-    order = [anchor, *(i for i in range(m) if i != anchor)]  # anchor first (DESIGN.md 4.5)
     object_poses = np.zeros((n, MAX_OBJECTS, POSE9), np.float32)
-    object_poses[:, :m] = pose9_from_T(T_ref_objects[:, order])
+    for a in np.unique(anchor):  # the active anchor first (DESIGN.md 4.5)
+        rows = anchor == a
+        order = [a, *(i for i in range(m) if i != a)]
+        object_poses[rows, :m] = pose9_from_T(T_ref_objects[rows][:, order])
     object_mask = np.zeros((n, MAX_OBJECTS), bool)
     object_mask[:, :m] = True
 
     points_ref = np.zeros((n, NUM_TRACE_KEYPOINTS, 3))
     points_ref[:, 0] = np.nan_to_num(T_ref_ee[:, LEFT, :3, 3])
     points_ref[:, 1] = np.nan_to_num(T_ref_ee[:, RIGHT, :3, 3])
-    points_ref[:, 2] = T_ref_objects[:, anchor, :3, 3]
+    points_ref[:, 2] = T_ref_objects[np.arange(n), anchor, :3, 3]
     trace_valid = np.stack([hand_valid[:, LEFT], hand_valid[:, RIGHT], np.ones(n, bool)], -1)
     T_cam_ref = invert_T(arrays.T_world_camera[sl]) @ T_world_ref
     uv, uv_mask = project_keypoints_2d(
@@ -182,7 +191,31 @@ def episode_rows(
         grasp=gripper.grasp[sl],
         grasp_closed=closed,
         T_ref_objects=T_ref_objects,
+        anchor_index=anchor,
     )
+
+
+def _tokens_by_anchor(
+    T_ref_ee: np.ndarray,
+    hand_valid: np.ndarray,
+    closed: np.ndarray,
+    T_ref_objects: np.ndarray,
+    anchor: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """ICT tokens with each frame's active anchor first: one `build_tokens` per anchor."""
+    object_valid = np.ones(T_ref_objects.shape[:2], bool)
+    ict = mask = None
+    for a in np.unique(anchor):
+        rows = anchor == a
+        t, k = build_tokens(
+            T_ref_ee[rows], hand_valid[rows], closed[rows], T_ref_objects[rows],
+            object_valid[rows], int(a),
+        )  # fmt: skip
+        if ict is None:
+            ict = np.zeros((len(anchor), *t.shape[1:]), t.dtype)
+            mask = np.zeros((len(anchor), *k.shape[1:]), k.dtype)
+        ict[rows], mask[rows] = t, k
+    return ict, mask
 
 
 def _split_hash(recording_id: str, seed: str) -> float:

@@ -251,7 +251,7 @@ def rows_task(
         decoded = load_decoded(decode_key)
         gripper = load_retarget(retarget_key)
         episodes = load_phases(phases_key).episodes
-        T_world_objects = latch_recording(
+        T_world_objects, anchors = latch_recording(
             episodes[0][0],
             gripper,
             load_objects(objects_key).T_world_objects,
@@ -266,6 +266,7 @@ def rows_task(
                 decoded.camera,
                 gripper,
                 T_world_objects,
+                anchors,
                 params.task_spec,
             )
             rows.save(folder / f"episode-{i:04d}.npz")

@@ -185,8 +185,8 @@ def _moved(T: np.ndarray, arrays: FrameArrays, gripper: RetargetResult, objects:
 
 
 def _rows(arrays, camera, gripper, objects, first=3, last=35):
-    latched = latch_recording(first, gripper, objects, SERVE_BREAD, RowParams())
-    return episode_rows(first, last, arrays, camera, gripper, latched, SERVE_BREAD)
+    latched, anchors = latch_recording(first, gripper, objects, SERVE_BREAD, RowParams())
+    return episode_rows(first, last, arrays, camera, gripper, latched, anchors, SERVE_BREAD)
 
 
 @settings(max_examples=15, deadline=None)

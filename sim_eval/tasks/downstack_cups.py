@@ -74,9 +74,16 @@ class CupShape:
     segments: int = 12
 
     @property
+    def lip_centre_radius_m(self) -> float:
+        """The lip's ring, centred on the wall: it narrows the mouth to under the bottom's
+        radius, so these cups stack rim on rim but do not nest (a mouth flush with the inner
+        wall, which lets them nest, widened the gap the push crosses: 5 of 11 oracle trials)."""
+        return self.rim_radius_m - self.wall_m / 2
+
+    @property
     def footprint_radius_m(self) -> float:
         """The widest point: the rim lip's outer edge."""
-        return self.rim_radius_m + self.lip_radius_m - self.wall_m / 2
+        return self.lip_centre_radius_m + self.lip_radius_m
 
 
 CUP = CupShape()
@@ -143,11 +150,6 @@ def sample_layout(
     )
 
 
-def upright(name: str) -> bool:
-    """The light-blue cup stands mouth up; the other two stand upside down."""
-    return name == LIGHT
-
-
 # --- Scene objects ----------------------------------------------------------------------------
 
 
@@ -160,17 +162,18 @@ def _cup_texture(name: str, seed: int, size: int = 128) -> bytes:
     return (np.clip(img, 0, 1) * 255).astype(np.uint8).tobytes()
 
 
-def _add_cup(spec: mujoco.MjSpec, obj: ObjectLayout, material: str, shape: CupShape) -> None:
+def add_cup(
+    spec: mujoco.MjSpec, obj: ObjectLayout, material: str, shape: CupShape, mouth_up: bool
+) -> None:
     """A hollow truncated cone in the body frame (origin at mid-height): a bottom disc at the
     narrow end, `segments` wall boxes along the slant, and capsule rings rounding both edges
     (a foot ring flush with the disc, and the lip at the mouth), so that a pushed cup slides
-    over another's edge instead of catching on a corner. The light-blue cup has its mouth up,
-    the others down."""
+    over another's edge instead of catching on a corner."""
     h, r0, r1, t, e = (
         shape.height_m, shape.bottom_radius_m, shape.rim_radius_m, shape.wall_m,
         shape.lip_radius_m,
     )  # fmt: skip
-    up = 1.0 if upright(obj.name) else -1.0  # where the mouth is, along the body z
+    up = 1.0 if mouth_up else -1.0  # where the mouth is, along the body z
     body = spec.worldbody.add_body(name=obj.name, pos=obj.T[:3, 3], quat=quat_wxyz(obj.T))
     body.add_freejoint(name=f"{obj.name}_joint")
 
@@ -207,7 +210,8 @@ def _add_cup(spec: mujoco.MjSpec, obj: ObjectLayout, material: str, shape: CupSh
             pos=[r_mid * np.cos(a), r_mid * np.sin(a), 0.0],
             quat=quat.tolist(),
         )
-    for ring, radius, z in (("lip", r1 - t / 2, up * z_end), ("foot", r0 - e, -up * z_end)):
+    rings = (("lip", shape.lip_centre_radius_m, up * z_end), ("foot", r0 - e, -up * z_end))
+    for ring, radius, z in rings:
         for k in range(n):
             a0, a1 = 2 * np.pi * k / n, 2 * np.pi * (k + 1) / n
             part(
@@ -224,7 +228,8 @@ def add_objects(spec: mujoco.MjSpec, layout: SceneLayout) -> None:
     """The three textured cups, in layout order."""
     for i, obj in enumerate(layout.objects):
         texture = _cup_texture(obj.name, layout.texture_seed + i)
-        _add_cup(spec, obj, add_texture(spec, obj.name, texture, 128, 4.0), CUP)
+        material = add_texture(spec, obj.name, texture, 128, 4.0)
+        add_cup(spec, obj, material, CUP, mouth_up=obj.name == LIGHT)
 
 
 def add_grasp_proxies(spec: mujoco.MjSpec, layout: SceneLayout) -> None:
@@ -258,6 +263,7 @@ class DownstackHandParams(BaseModel):
     push_height_m: tuple[float, float] = (0.015, 0.03)  # pinch point above the supporting top
     push_start_gap_m: tuple[float, float] = (0.02, 0.04)  # hand beside the cup before the push
     push_speed_mps: tuple[float, float] = (0.04, 0.07)
+    push_tip_distance_m: float = 0.015  # thumb to index while pushing: closed
     grasp_below_top_m: tuple[float, float] = (0.012, 0.02)  # pinch under the white cup's bottom
     place_clearance_m: float = 0.004  # white rim above the light-blue rim at release
     place_offset_m: float = 0.003  # release point around the light-blue cup's axis
@@ -277,7 +283,9 @@ def script(
     speed = uniform(rng, hp.speed_scale)
     hand = HandScript(head, table_h, rng, hp, speed)
 
-    # Push: the open hand beside the cup's right side, fingers down, palm facing left.
+    # Push with the closed hand (thumb on the index, as the robot's closed fingers do), closed
+    # far from every cup so that no grasp is latched (tasks/latching.py: onsets only), beside
+    # the cup's right side, fingers down.
     top = table_h + h  # the bottoms the light-blue cup slides on
     push_z = top + uniform(rng, dp.push_height_m)
     R_push = pinch_rotation(np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.15, -1.0]))
@@ -288,16 +296,17 @@ def script(
     end = np.array([dark[0, 3] + contact, dark[1, 3], push_z])
     hand.rest(head.t_manip_s)
     hand.pause(rng.uniform(0.0, 0.3))
+    fist = opening_for_tip_distance(dp.push_tip_distance_m)
     via = hand.via_in_front_of_table(start + np.array([0, 0, 0.08]), 0.16)
-    hand.move(via, turn_between(hand.R_rest, R_push, 0.6), 0.9, 0.35, 0.7)
-    hand.move(start + np.array([0.0, 0.0, 0.07]), R_push, 0.9, 0.3, 0.6)
-    hand.move(start, R_push, 0.9, 0.08, 0.5)
-    hand.move(start - np.array([side - contact, 0.0, 0.0]), R_push, 0.9, 0.05, 0.3)  # touch
+    hand.move(via, turn_between(hand.R_rest, R_push, 0.6), fist, 0.35, 0.7)
+    hand.move(start + np.array([0.0, 0.0, 0.07]), R_push, fist, 0.3, 0.6)
+    hand.move(start, R_push, fist, 0.08, 0.5)
+    hand.move(start - np.array([side - contact, 0.0, 0.0]), R_push, fist, 0.05, 0.3)  # touch
     t_push = hand.t
-    hand.move(end, R_push, 0.9, uniform(rng, dp.push_speed_mps), 0.8)
+    hand.move(end, R_push, fist, uniform(rng, dp.push_speed_mps), 0.8)
     t_pushed = hand.t
-    hand.move(end + np.array([0.03, 0.0, 0.0]), R_push, 0.9, 0.08, 0.3)  # off the cup, then up
-    hand.move(end + np.array([0.03, 0.0, 0.09]), R_push, 0.9, 0.15, 0.5)
+    hand.move(end + np.array([0.03, 0.0, 0.0]), R_push, fist, 0.08, 0.3)  # off the cup, then up
+    hand.move(end + np.array([0.03, 0.0, 0.09]), R_push, fist, 0.15, 0.5)
 
     # Grasp the white cup from above, just under its bottom (its top, upside down).
     jaw = rotz(np.deg2rad(rng.normal(0.0, hp.grasp_yaw_jitter_deg))) @ np.array([0.0, 1.0, 0.0])
