@@ -130,9 +130,10 @@ def main(argv: list[str] | None = None) -> None:
         results.append(result)
         track = " ".join(f"{n}={1000 * v:.1f}" for n, v in result["track_median_m"].items())
         sweep = " ".join(f"{n}={1000 * v:.1f}" for n, v in result["sweep_err_m"].items())
+        retarget_mm = 1000 * result["retarget_median_m"]
         print(
             f"{upload.name}: manip recall {result['manip_recall']:.3f} precision"
-            f" {result['kept_precision']:.3f} | retarget {1000 * result['retarget_median_m']:.1f} mm"
+            f" {result['kept_precision']:.3f} | retarget {retarget_mm:.1f} mm"
             f" | sweep mm {sweep} | tracked median mm {track} | swap {result['swapped']}"
             f" | anchor {result['anchor_agreement']:.3f}"
         )
@@ -141,19 +142,18 @@ def main(argv: list[str] | None = None) -> None:
     names = list(results[0]["track_median_m"])
     print(f"\n{len(results)}/{len(uploads)} recordings preprocessed")
     for n in names:
-        sweep = np.median([r["sweep_err_m"][n] for r in results])
-        track = np.median([r["track_median_m"][n] for r in results])
-        worst = max(r["track_median_m"][n] for r in results)
-        print(
-            f"{n:<16} sweep median {1000 * sweep:5.1f} mm  tracked median {1000 * track:5.1f} mm  worst recording {1000 * worst:5.1f} mm"
-        )
+        sweep = 1000 * np.median([r["sweep_err_m"][n] for r in results])
+        track = 1000 * np.median([r["track_median_m"][n] for r in results])
+        worst = 1000 * max(r["track_median_m"][n] for r in results)
+        print(f"{n:<16} sweep median {sweep:5.1f} mm  tracked median {track:5.1f} mm", end="")
+        print(f"  worst recording {worst:5.1f} mm")
+    anchor = [r["anchor_agreement"] for r in results]
     print(f"identity swaps: {sum(r['swapped'] for r in results)}")
-    print(
-        f"anchor agreement (manipulation frames): {np.mean([r['anchor_agreement'] for r in results]):.3f} mean, {min(r['anchor_agreement'] for r in results):.3f} worst"
-    )
-    print(
-        f"manipulation recall {np.mean([r['manip_recall'] for r in results]):.3f}, kept precision {np.mean([r['kept_precision'] for r in results]):.3f}"
-    )
+    print(f"anchor agreement, manipulation frames: {np.mean(anchor):.3f} mean", end="")
+    print(f", {min(anchor):.3f} worst")
+    recall = np.mean([r["manip_recall"] for r in results])
+    precision = np.mean([r["kept_precision"] for r in results])
+    print(f"manipulation recall {recall:.3f}, kept precision {precision:.3f}")
     print(f"retarget median {1000 * np.median([r['retarget_median_m'] for r in results]):.1f} mm")
 
 

@@ -18,7 +18,7 @@ from prefect.futures import PrefectFuture
 
 from flows.service.settings import get_service_settings, task_runner
 from schemas.errors import HumanEgoError, StorageError
-from schemas.task_specs import get_task_spec
+from schemas.task_specs import OptionalTaskName, get_task_spec
 from storage.artefacts import ArtefactStore
 from storage.datasets import open_stored_dataset, register_dataset
 from storage.registry import Registry
@@ -100,7 +100,7 @@ def publish_dataset_task(summary: PreprocessSummary) -> None:
 
 @flow(name="preprocess", task_runner=task_runner(get_service_settings()))
 def preprocess(
-    task: str | None = None,
+    task: OptionalTaskName = None,
     recording_ids: list[str] | None = None,
     params: PreprocessParams | None = None,
 ) -> PreprocessSummary:

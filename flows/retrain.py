@@ -17,6 +17,7 @@ from flows.train import train
 from schemas.constants import DEFAULT_TASK
 from schemas.errors import HumanEgoError
 from sim_eval.evaluate import EvalParams
+from sim_eval.tasks import SimTaskName
 from storage.best_runs import best_runs, mark_if_best
 from storage.evaluations import evaluation, evaluations
 from storage.registry import Registry
@@ -45,7 +46,7 @@ def mark_best_task(task_name: str, run_id: str, evaluation_ids: list[str]) -> tu
 
 @flow(name="retrain-and-evaluate")
 def retrain_and_evaluate(
-    task: str = DEFAULT_TASK,
+    task: SimTaskName = DEFAULT_TASK,
     profile: str = "cpu-small",
     overrides: list[str] | None = None,
     conditions: list[str] | None = None,

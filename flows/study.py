@@ -37,7 +37,7 @@ from schemas.constants import DEFAULT_TASK
 from schemas.errors import HumanEgoError
 from sim_eval.evaluate import EvalParams, evaluation_task, wilson_interval
 from sim_eval.synth import SynthParams, _generate_one, episode_name
-from sim_eval.tasks import get_task
+from sim_eval.tasks import SimTaskName, get_task
 from storage.datasets import registered_dataset
 from storage.registry import Registry
 from storage.registry.models import StudyPoint
@@ -315,7 +315,7 @@ _RUNNER = task_runner(get_service_settings())  # synthesis fans out over it, as 
 
 @flow(name="study-data-efficiency", task_runner=_RUNNER)
 def data_efficiency_study(
-    task: str = DEFAULT_TASK,
+    task: SimTaskName = DEFAULT_TASK,
     minutes: tuple[float, ...] = (4.0, 8.0, 15.0, 30.0),
     seeds: int = 3,
     training: Training | None = None,
@@ -336,7 +336,7 @@ def data_efficiency_study(
 
 @flow(name="study-ablation", task_runner=_RUNNER)
 def ablation_study(
-    task: str = DEFAULT_TASK,
+    task: SimTaskName = DEFAULT_TASK,
     representation_minutes: float = 30.0,
     auxiliary_minutes: float = 15.0,
     seeds: int = 1,

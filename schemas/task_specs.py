@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import tomllib
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import (
     BaseModel,
@@ -186,6 +186,10 @@ DOWNSTACK_CUPS = TaskSpec(
 
 _TASK_SPECS: dict[str, TaskSpec] = {spec.name: spec for spec in (SERVE_BREAD, DOWNSTACK_CUPS)}
 assert DEFAULT_TASK in _TASK_SPECS
+
+# A flow parameter naming a task: a deployment's form offers the built-in tasks (issue 30 item
+# 6); validation still takes any name, so a lab's declared task (a TOML file) works too.
+OptionalTaskName = Annotated[str | None, Field(json_schema_extra={"enum": sorted(_TASK_SPECS)})]
 
 
 def register_task_spec(spec: TaskSpec) -> None:

@@ -43,7 +43,7 @@ from sim_eval.mcap_log import RolloutLog
 from sim_eval.robot import SEG_ARM, SEG_FIRST_OBJECT
 from sim_eval.scenes import get_condition
 from sim_eval.task import SimTask
-from sim_eval.tasks import get_task
+from sim_eval.tasks import SimTaskName, get_task
 
 log = logging.getLogger(__name__)
 ARM_LABELS = tuple(SEG_ARM.values())  # the segmentation labels the frontend masks out
@@ -126,7 +126,7 @@ class AgentSpec(BaseModel):
 
 
 class EvalParams(BaseModel):
-    task: str = DEFAULT_TASK
+    task: SimTaskName = DEFAULT_TASK
     condition: str = "nominal"
     trials: int = Field(40, ge=1)  # 40 trials per condition (appendix D.2)
     first_seed: int = 0

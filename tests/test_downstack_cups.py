@@ -157,3 +157,18 @@ def test_the_robot_frontend_switches_the_anchor_when_the_oracle_pushes():
     env.close()
     assert all(a == LIGHT for phase, a in seen if phase in ("above_push", "beside", "push"))
     assert seen[-1] == ("above", WHITE)
+
+
+def test_the_deployment_forms_offer_every_registered_task():
+    from prefect.utilities.callables import parameter_schema
+
+    from flows.evaluate import evaluate
+    from flows.preprocess import preprocess
+    from flows.retrain import retrain_and_evaluate
+
+    for flow in (preprocess, retrain_and_evaluate):
+        schema = parameter_schema(flow.fn).model_dump()
+        assert {"serve_bread", "downstack_cups"} <= set(schema["properties"]["task"]["enum"])
+    schema = parameter_schema(evaluate.fn).model_dump()
+    task = schema["definitions"]["EvalParams"]["properties"]["task"]
+    assert {"serve_bread", "downstack_cups"} <= set(task["enum"])

@@ -8,6 +8,9 @@ from __future__ import annotations
 
 import importlib
 import pkgutil
+from typing import Annotated
+
+from pydantic import Field
 
 from schemas.errors import UnknownTaskError
 from schemas.task_specs import get_task_spec, register_task_spec
@@ -41,3 +44,6 @@ def get_task(name: str) -> SimTask:
 
 for _module in pkgutil.iter_modules(__path__):
     register_task(importlib.import_module(f"{__name__}.{_module.name}").TASK)
+
+# A parameter naming a simulated task: a deployment's form offers the registered ones.
+SimTaskName = Annotated[str, Field(json_schema_extra={"enum": task_names()})]

@@ -374,8 +374,8 @@ ARRIVAL: dict[str, dict[str, float]] = {
     "carry": {"rotation_tolerance_rad": np.pi},
     "lower": {"position_tolerance_m": 0.003, "rotation_tolerance_rad": 0.2},
 }
-PHASES = ("above_push", "beside", "push", "back", "clear", "above", "down", "close", "lift", "carry",
-          "lower", "open", "retreat", "done")  # fmt: skip
+PHASES = ("above_push", "beside", "push", "back", "clear", "above", "down", "close", "lift",
+          "carry", "lower", "open", "retreat", "done")  # fmt: skip
 GRASP_CLOSED = {"above_push", "beside", "push", "back", "clear", "close", "lift", "carry", "lower"}
 
 
