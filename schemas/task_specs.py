@@ -187,9 +187,16 @@ DOWNSTACK_CUPS = TaskSpec(
 _TASK_SPECS: dict[str, TaskSpec] = {spec.name: spec for spec in (SERVE_BREAD, DOWNSTACK_CUPS)}
 assert DEFAULT_TASK in _TASK_SPECS
 
-# A flow parameter naming a task: a deployment's form offers the built-in tasks (issue 30 item
-# 6); validation still takes any name, so a lab's declared task (a TOML file) works too.
-OptionalTaskName = Annotated[str | None, Field(json_schema_extra={"enum": sorted(_TASK_SPECS)})]
+# A flow parameter naming a task (or none): a deployment's form lists the built-in tasks
+# (issue 30 item 6) as examples, not as an enum, which Prefect would enforce on every run: a
+# lab's declared task (a TOML file) must still be accepted.
+_BUILT_IN = sorted(_TASK_SPECS)
+OptionalTaskName = Annotated[
+    str | None,
+    Field(
+        description=f"task, e.g. {', '.join(_BUILT_IN)}", json_schema_extra={"examples": _BUILT_IN}
+    ),
+]
 
 
 def register_task_spec(spec: TaskSpec) -> None:
