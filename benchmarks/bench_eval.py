@@ -1,13 +1,14 @@
 """Simulated evaluation throughput: trials per minute, and where the time goes.
 
-Runs a few Serve Bread trials with the scripted oracle (no frontend, no network) and with a
-`cpu-small` policy behind the full robot frontend (random weights unless HUMANEGO_BENCH_RUN
-names a trained run folder: the cost is the same), and prints trials per minute and the share
+Runs a few trials of one task (Serve Bread unless `--task` names another) with the scripted
+oracle (no frontend, no network) and with a `cpu-small` policy behind the full robot frontend
+(random weights unless HUMANEGO_BENCH_RUN names a trained run folder: the cost is the same),
+and prints trials per minute and the share
 of wall time spent in physics, rendering, frontend (mask, inpaint, render, tokens), policy
 (20 Euler steps) and control (controller + IK), plus logging (MP4 + MCAP). The capped policy
 run's trials per minute are projected to episodes as long as the oracle's.
 
-    .venv/bin/python -m benchmarks.bench_eval
+    .venv/bin/python -m benchmarks.bench_eval [--task downstack_cups]
 """
 
 from __future__ import annotations
@@ -86,14 +87,20 @@ def _run(
     return sim_s / trials
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
+    import argparse
+
+    from schemas.constants import DEFAULT_TASK
     from sim_eval.env import EnvParams
     from sim_eval.evaluate import EvalParams, OracleAgent
 
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--task", default=DEFAULT_TASK, help="simulated task")
+    task = parser.parse_args(argv).task
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp)
-        episode_s = _run("oracle", OracleAgent(), ORACLE_TRIALS, EvalParams(), out)
-        capped = EvalParams(env=EnvParams(max_episode_s=POLICY_EPISODE_S))
+        episode_s = _run("oracle", OracleAgent(), ORACLE_TRIALS, EvalParams(task=task), out)
+        capped = EvalParams(task=task, env=EnvParams(max_episode_s=POLICY_EPISODE_S))
         _run("cpu-small", _cpu_small_agent(), POLICY_TRIALS, capped, out, episode_s)
 
 

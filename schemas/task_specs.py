@@ -84,9 +84,12 @@ class TaskSpec(BaseModel):
     @model_validator(mode="after")
     def _anchor_is_an_object(self) -> TaskSpec:
         names = [o.name for o in self.objects]
-        for anchor in [*self.anchor_sequence, *self.pushed_objects]:
-            if anchor not in names:
-                raise ValueError(f"object {anchor!r} is none of the objects {names}")
+        for kind, name in [
+            *(("anchor", a) for a in self.anchor_sequence),
+            *(("pushed object", p) for p in self.pushed_objects),
+        ]:
+            if name not in names:
+                raise ValueError(f"{kind} {name!r} is none of the objects {names}")
         if len(set(self.anchor_sequence)) < len(self.anchor_sequence):
             raise ValueError(f"later_anchors: {self.anchor_sequence} names an object twice")
         if not self.arms:

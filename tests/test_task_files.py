@@ -63,7 +63,8 @@ def test_evaluating_a_declared_task_says_it_has_no_simulation(data_dir: Path) ->
     result = CliRunner().invoke(app, ["evaluate", "--policy", "oracle", "--task", "cup_saucer"])
     assert result.exit_code == 1
     assert result.output.strip().splitlines() == [
-        "error: task 'cup_saucer' has no simulation: simulated tasks are serve_bread"
+        "error: task 'cup_saucer' has no simulation: simulated tasks are"
+        " downstack_cups, serve_bread"
     ]
 
 
