@@ -6,8 +6,9 @@ controller reads from `tasks.policy.inference.ActionChunk` (`sim_eval.controller
 positions, rotations, grasp values over K = 50 steps at the dataset rate), so the controller
 cannot tell them apart; it does not import the policy package (torch) to build them.
 
-A task's oracle (`SimTask.make_oracle`, e.g. sim_eval/tasks/serve_bread.py) walks through its
-steps, each a goal pose in the world frame; `chunk_towards` turns the current goal into a
+A task's oracle (`SimTask.make_oracle`, e.g. sim_eval/tasks/serve_bread.py) is a `StepOracle`:
+it walks through its named steps, each a goal pose in the world frame; `chunk_towards` turns
+the current goal into a
 chunk that runs from the arm's forward-kinematics pose towards it at a fixed speed, rotating
 no faster than the paper's safety cage allows, 0.02 rad per cycle (position and rotation
 arrive together; ours allows more). The grasp channel is constant per chunk, so the
@@ -17,7 +18,7 @@ any-over-horizon rule closes the gripper only once the arm has arrived.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, ClassVar, Protocol
 
 import numpy as np
 from pydantic import BaseModel, Field
@@ -112,3 +113,89 @@ def chunk_towards(
     hand_mask = np.zeros(2, dtype=bool)
     hand_mask[side] = True
     return ScriptedChunk(positions, rotations, grasp, hand_mask)
+
+
+class StepParams(Protocol):
+    """What `StepOracle` reads of a task oracle's parameters."""
+
+    motion: OracleMotion
+    dwell_s: float  # a dwell step's length (the gripper closing or opening)
+    phase_timeout_s: float  # any other step ends after this long, arrived or not
+
+
+class StepOracle:
+    """A scripted oracle as named steps, each a goal pose in the world frame; the step machine,
+    the arm it drives and the planning towards the current goal, which every task's oracle
+    shares. A task names its `steps` (the last one, "done", holds), the ones that keep the
+    gripper closed and the ones whose end pose the next steps hold (`_hold`), and gives
+    `_goal`; `_arrival`, `_finished` and `_on_done` refine when a step ends and what it
+    records, `_motion` how fast a step's chunks move."""
+
+    steps: ClassVar[tuple[str, ...]]
+    closed_steps: ClassVar[frozenset[str]]
+    hold_after: ClassVar[frozenset[str]]
+    dwell_steps: ClassVar[frozenset[str]] = frozenset({"close", "open"})
+
+    def __init__(self, params: StepParams) -> None:
+        self.params = params
+
+    @property
+    def phase(self) -> str:
+        return self.steps[self._step]
+
+    @property
+    def closing(self) -> bool:
+        return self.phase in self.closed_steps
+
+    def reset(self, env: RobotEnv) -> None:
+        from schemas.constants import HANDS
+
+        self.env = env
+        self.side = HANDS.index(env.task_spec.arms[0])
+        self.ik = env.ik[env.task_spec.arms[0]]
+        self._step = 0
+        self.phase_start_s = 0.0
+        self._hold = np.eye(4)
+
+    def _reachable(self, poses: list[np.ndarray]) -> bool:
+        seed = np.array([0.0, 1.0, 1.0, 0.0, 0.0, 0.0])
+        return all(self.ik.solve(T, seed).converged for T in poses)
+
+    def _goal(self, name: str, T_world_ee: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def _motion(self, name: str) -> OracleMotion:
+        return self.params.motion
+
+    def _arrival(self, name: str) -> OracleMotion:
+        return self.params.motion
+
+    def _finished(self, name: str, T_world_ee: np.ndarray, goal: np.ndarray, elapsed: float):
+        if name in self.dwell_steps:
+            return elapsed >= self.params.dwell_s
+        return (
+            arrived(T_world_ee, goal, self._arrival(name)) or elapsed > self.params.phase_timeout_s
+        )
+
+    def _on_done(self, name: str, T_world_ee: np.ndarray) -> None:
+        """What a step records as it ends (e.g. the object's pose in the gripper)."""
+
+    def _advance(self, obs: RobotObservation, T_world_ee: np.ndarray, goal: np.ndarray) -> None:
+        name = self.phase
+        if name == "done" or not self._finished(
+            name, T_world_ee, goal, obs.time_s - self.phase_start_s
+        ):
+            return
+        if name in self.hold_after:
+            self._hold = T_world_ee.copy()
+        self._on_done(name, T_world_ee)
+        self._step += 1
+        self.phase_start_s = obs.time_s
+
+    def plan(self, obs: RobotObservation) -> ScriptedChunk:
+        T_world_cam = self.env.robot.T_world_cam
+        T_world_ee = T_world_cam @ obs.T_cam_ee[self.side]
+        self._advance(obs, T_world_ee, self._goal(self.phase, T_world_ee))
+        goal = self._goal(self.phase, T_world_ee)
+        motion = self._motion(self.phase)
+        return chunk_towards(obs, T_world_cam, self.side, T_world_ee, goal, self.closing, motion)

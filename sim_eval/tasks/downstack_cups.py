@@ -38,9 +38,9 @@ from sim_eval.demonstration import (
     turn_between,
     walk_in_and_sweep,
 )
-from sim_eval.env import RobotEnv, RobotObservation, grasp_rotation
+from sim_eval.env import RobotEnv, grasp_rotation
 from sim_eval.human import opening_for_tip_distance
-from sim_eval.oracle import OracleMotion, ScriptedChunk, arrived, chunk_towards
+from sim_eval.oracle import OracleMotion, StepOracle
 from sim_eval.scenes import (
     CONDITIONS,
     TABLE_SIZE_XY,
@@ -379,35 +379,22 @@ PHASES = ("above_push", "beside", "push", "back", "clear", "above", "down", "clo
 GRASP_CLOSED = {"above_push", "beside", "push", "back", "clear", "close", "lift", "carry", "lower"}
 
 
-class DownstackOracle:
+class DownstackOracle(StepOracle):
     """Closed fingers beside the light-blue cup, push it left until it stands on the dark-blue
-    one (true poses every plan), back off and rise; then grasp the white
-    cup from above, lift it over the stack, lower it onto the light-blue rim and open. A step
-    ends when the arm is there or after its time limit."""
+    one (true poses every plan), back off and rise; then grasp the white cup from above, lift
+    it over the stack, lower it onto the light-blue rim and open. A step ends when the arm is
+    there or after its time limit."""
+
+    steps = PHASES
+    closed_steps = frozenset(GRASP_CLOSED)
+    hold_after = frozenset({"push", "back", "down", "lift", "carry", "lower"})
 
     def __init__(self, params: OracleParams | None = None) -> None:
-        self.params = params or OracleParams()
-
-    @property
-    def phase(self) -> str:
-        return PHASES[self._step]
-
-    @property
-    def closing(self) -> bool:
-        return self.phase in GRASP_CLOSED
+        super().__init__(params or OracleParams())
 
     def reset(self, env: RobotEnv) -> None:
-        self.env = env
-        self.side = HANDS.index(env.task_spec.arms[0])
-        self.ik = env.ik[env.task_spec.arms[0]]
-        self._step = 0
-        self.phase_start_s = 0.0
+        super().reset(env)
         self._R_grasp: np.ndarray | None = None
-        self._hold = np.eye(4)
-
-    def _reachable(self, poses: list[np.ndarray]) -> bool:
-        seed = np.array([0.0, 1.0, 1.0, 0.0, 0.0, 0.0])
-        return all(self.ik.solve(T, seed).converged for T in poses)
 
     def _push_R(self) -> np.ndarray:
         """Fingers down and leaning into the push, jaw along it: the closed fingers' narrow
@@ -480,36 +467,22 @@ class DownstackOracle:
             return self._ee_for_white(T_world_ee, light[:2, 3], stack_rim + clearance)
         return make_T(self._hold[:3, :3], self._hold[:3, 3] + [0, 0, p.approach_height_m])
 
-    def _advance(self, obs: RobotObservation, T_world_ee: np.ndarray, goal: np.ndarray) -> None:
-        name = self.phase
-        elapsed = obs.time_s - self.phase_start_s
-        if name in ("close", "open"):
-            done = elapsed >= self.params.dwell_s
-        elif name == "done":
-            return
-        elif name == "push":
-            poses = self.env.object_poses_world()
-            left = poses[LIGHT][0, 3] - poses[DARK][0, 3]
-            done = left < self.params.push_done_m or elapsed > self.params.phase_timeout_s
-        else:
-            motion = self.params.motion.model_copy(update=ARRIVAL.get(name, {}))
-            done = arrived(T_world_ee, goal, motion) or elapsed > self.params.phase_timeout_s
-        if not done:
-            return
-        if name in ("push", "back", "down", "lift", "carry", "lower"):
-            self._hold = T_world_ee.copy()
-        self._step += 1
-        self.phase_start_s = obs.time_s
+    def _arrival(self, name: str) -> OracleMotion:
+        return self.params.motion.model_copy(update=ARRIVAL.get(name, {}))
 
-    def plan(self, obs: RobotObservation) -> ScriptedChunk:
-        T_world_cam = self.env.robot.T_world_cam
-        T_world_ee = T_world_cam @ obs.T_cam_ee[self.side]
-        self._advance(obs, T_world_ee, self._goal(self.phase, T_world_ee))
-        goal = self._goal(self.phase, T_world_ee)
-        motion = self.params.motion
-        if self.phase == "push":
-            motion = motion.model_copy(update={"speed_mps": self.params.push_speed_mps})
-        return chunk_towards(obs, T_world_cam, self.side, T_world_ee, goal, self.closing, motion)
+    def _finished(
+        self, name: str, T_world_ee: np.ndarray, goal: np.ndarray, elapsed: float
+    ) -> bool:
+        if name != "push":
+            return super()._finished(name, T_world_ee, goal, elapsed)
+        poses = self.env.object_poses_world()
+        left = poses[LIGHT][0, 3] - poses[DARK][0, 3]  # still to travel
+        return left < self.params.push_done_m or elapsed > self.params.phase_timeout_s
+
+    def _motion(self, name: str) -> OracleMotion:
+        if name == "push":
+            return self.params.motion.model_copy(update={"speed_mps": self.params.push_speed_mps})
+        return self.params.motion
 
 
 # --- Success ----------------------------------------------------------------------------------

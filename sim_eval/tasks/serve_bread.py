@@ -29,8 +29,8 @@ from sim_eval.demonstration import (
     turn_between,
     walk_in_and_sweep,
 )
-from sim_eval.env import RobotEnv, RobotObservation, grasp_rotation
-from sim_eval.oracle import OracleMotion, ScriptedChunk, arrived, chunk_towards
+from sim_eval.env import RobotEnv, grasp_rotation
+from sim_eval.oracle import OracleMotion, StepOracle
 from sim_eval.scenes import (
     TABLE_SIZE_XY,
     ObjectLayout,
@@ -302,38 +302,25 @@ PHASES = ("above", "down", "close", "lift", "carry", "lower", "open", "retreat",
 GRASP_CLOSED = {"close", "lift", "carry", "lower"}
 
 
-class ServeBreadOracle:
+class ServeBreadOracle(StepOracle):
     """Above the bread -> down around it -> close -> lift -> above the plate -> lower -> open
     -> retreat, reading the true croissant and plate poses every plan. A step ends when the arm
     is there (or after its time limit); grasp and placement pitch the fingers (and move the
     release point towards the arm, within the plate) only when a vertical gripper cannot
     reach."""
 
+    steps = PHASES
+    closed_steps = frozenset(GRASP_CLOSED)
+    hold_after = frozenset({"down", "lift", "carry", "lower"})
+
     def __init__(self, params: OracleParams | None = None) -> None:
-        self.params = params or OracleParams()
-
-    @property
-    def phase(self) -> str:
-        return PHASES[self._step]
-
-    @property
-    def closing(self) -> bool:
-        return self.phase in GRASP_CLOSED
+        super().__init__(params or OracleParams())
 
     def reset(self, env: RobotEnv) -> None:
-        self.env = env
-        self.side = HANDS.index(env.task_spec.arms[0])
-        self.ik = env.ik[env.task_spec.arms[0]]
-        self._step = 0
-        self.phase_start_s = 0.0
+        super().reset(env)
         self._R_grasp: np.ndarray | None = None
         self._T_ee_bread: np.ndarray | None = None
         self._place: tuple[np.ndarray, np.ndarray] | None = None  # R_ee, bread xy
-
-    def _reachable(self, poses: list[np.ndarray]) -> bool:
-        return all(
-            self.ik.solve(T, np.array([0.0, 1.0, 1.0, 0.0, 0.0, 0.0])).converged for T in poses
-        )
 
     # --- goals (world frame) -------------------------------------------------------------------
     def _grasp_R(self, T_bread: np.ndarray, R_now: np.ndarray) -> np.ndarray:
@@ -407,37 +394,10 @@ class ServeBreadOracle:
             return self._hold
         return make_T(self._hold[:3, :3], self._hold[:3, 3] + [0, 0, p.approach_height_m])
 
-    # --- planning ------------------------------------------------------------------------------
-    def _advance(self, obs: RobotObservation, T_world_ee: np.ndarray, goal: np.ndarray) -> None:
-        name = self.phase
-        elapsed = obs.time_s - self.phase_start_s
-        if name in ("close", "open"):
-            done = elapsed >= self.params.dwell_s
-        elif name == "done":
-            return
-        else:
-            done = (
-                arrived(T_world_ee, goal, self.params.motion)
-                or elapsed > self.params.phase_timeout_s
-            )
-        if not done:
-            return
-        if name in ("down", "lift", "carry", "lower"):
-            self._hold = T_world_ee.copy()
+    def _on_done(self, name: str, T_world_ee: np.ndarray) -> None:
         if name == "close":  # the bread's pose in the gripper, for the placement
             anchor = self.env.object_poses_world()[self.env.task_spec.anchor]
             self._T_ee_bread = invert_T(T_world_ee) @ anchor
-        self._step += 1
-        self.phase_start_s = obs.time_s
-
-    def plan(self, obs: RobotObservation) -> ScriptedChunk:
-        T_world_cam = self.env.robot.T_world_cam
-        T_world_ee = T_world_cam @ obs.T_cam_ee[self.side]
-        self._advance(obs, T_world_ee, self._goal(self.phase, T_world_ee))
-        goal = self._goal(self.phase, T_world_ee)
-        return chunk_towards(
-            obs, T_world_cam, self.side, T_world_ee, goal, self.closing, self.params.motion
-        )
 
 
 # --- Success ----------------------------------------------------------------------------------
