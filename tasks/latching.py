@@ -22,8 +22,8 @@ Rule details (ours where the paper is silent):
   follows grasps only; a pushed object is tracked through its push, not re-localised after it,
   because the head is still while manipulating (no parallax to triangulate from) and the robot
   camera is static: the gripper's motion is the only view of the push both sides share.
-All poses are in one frame of the caller's choice (world, REF or the robot base); the rule is
-equivariant under any rigid change of that frame.
+All poses are in one frame of the caller's choice (world, REF or the robot base), with `up`
+given in it for the push rule; the rule is equivariant under any rigid change of that frame.
 """
 
 from __future__ import annotations

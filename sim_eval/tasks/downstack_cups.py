@@ -273,7 +273,7 @@ def script(
     layout: SceneLayout, rng: np.random.Generator, params: DemoParams | None = None
 ) -> Demonstration:
     """One Downstack Cups demonstration: reach beside the light-blue cup, push it left onto the
-    dark-blue cup with the open hand, lift away, grasp the white cup from above, lift it over
+    dark-blue cup with the closed hand, lift away, grasp the white cup from above, lift it over
     the stack, lower it onto the light-blue rim, release, retreat and rest."""
     p, dp = params or DemoParams(), DownstackHandParams()
     tl, hp = p.timeline, p.hand
@@ -291,8 +291,10 @@ def script(
     R_push = pinch_rotation(np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.15, -1.0]))
     side = CUP.rim_radius_m + uniform(rng, dp.push_start_gap_m)
     start = np.array([light[0, 3] + side, light[1, 3], push_z])
-    # The hand's contact sits `side - gap` right of the cup centre: stop when it is over dark.
+    # The pinch point touches the cup `contact` right of its axis, and the push ends with it
+    # that far right of the dark-blue cup's axis: the light-blue cup then stands on it.
     contact = CUP.rim_radius_m + 0.012
+    touch = np.array([light[0, 3] + contact, light[1, 3], push_z])
     end = np.array([dark[0, 3] + contact, dark[1, 3], push_z])
     hand.rest(head.t_manip_s)
     hand.pause(rng.uniform(0.0, 0.3))
@@ -301,7 +303,7 @@ def script(
     hand.move(via, turn_between(hand.R_rest, R_push, 0.6), fist, 0.35, 0.7)
     hand.move(start + np.array([0.0, 0.0, 0.07]), R_push, fist, 0.3, 0.6)
     hand.move(start, R_push, fist, 0.08, 0.5)
-    hand.move(start - np.array([side - contact, 0.0, 0.0]), R_push, fist, 0.05, 0.3)  # touch
+    hand.move(touch, R_push, fist, 0.05, 0.3)
     t_push = hand.t
     hand.move(end, R_push, fist, uniform(rng, dp.push_speed_mps), 0.8)
     t_pushed = hand.t
@@ -322,7 +324,7 @@ def script(
     t_attach = hand.pause(rng.uniform(0.35, 0.6) / speed, opening)
 
     # Over the stack: the white rim just above the light-blue rim (light blue now on dark).
-    light_end = light[:3, 3] + np.array([*(end[:2] - (start[:2] - [side - contact, 0.0])), 0.0])
+    light_end = light[:3, 3] + end - touch
     rim = light_end[2] + h / 2 + dp.place_clearance_m
     place = np.array([*light_end[:2], rim + h - below])
     place[:2] += rng.uniform(-dp.place_offset_m, dp.place_offset_m, 2)
