@@ -71,7 +71,7 @@ class TaskSpec(BaseModel):
     # A multi-step task's later anchors, in sub-task order: the active anchor moves from
     # `anchor` along these as each sub-task ends (tasks/anchor.py; issue 30 item 2).
     later_anchors: list[str] = Field(default_factory=list)
-    # Objects the task moves by contact, not a grasp: latching shoves them with the gripper
+    # Objects the task moves by contact, not a grasp: latching slides them with the gripper
     # (tasks/latching.py's push rule).
     pushed_objects: list[str] = Field(default_factory=list)
     arms: list[Literal["left", "right"]]
