@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from datetime import datetime
 from pathlib import Path
+from typing import Literal
 
 import pyarrow as pa
 from pydantic import BaseModel
@@ -94,6 +95,10 @@ class DatasetInfo(BaseModel):
     image_width: int = POLICY_IMAGE_WIDTH
     created_at: datetime
     features: dict[str, FeatureInfo]
+    # Which object comes first in observation.ict and observation.object_poses and is the 2D
+    # trace's `anchor`: each frame's active anchor (tasks/anchor.py; issue 30 item 2), which
+    # for a single-step task is its one anchor.
+    anchor_order: Literal["active"] = "active"
 
 
 def check_schema(actual: pa.Schema, expected: pa.Schema, file: Path | str) -> None:
