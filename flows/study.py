@@ -36,7 +36,7 @@ from flows.train import train
 from schemas.constants import DEFAULT_TASK
 from schemas.errors import HumanEgoError
 from sim_eval.evaluate import EvalParams, evaluation_task, wilson_interval
-from sim_eval.synth import SynthParams, _generate_one, episode_name
+from sim_eval.synth import SynthParams, episode_name, generate_upload
 from sim_eval.tasks import SimTaskName, get_task
 from storage.datasets import registered_dataset
 from storage.registry import Registry
@@ -133,7 +133,7 @@ def synthesise_task(task_name: str, seed: int, index: int, inbox: str, params: S
     (folder / f"{name}.done").unlink(missing_ok=True)
     # sim_eval's writer of one complete upload (a hidden folder renamed into place, then its
     # .done marker): private there, used here rather than copied.
-    return str(_generate_one(task_name, seed, index, folder, params))
+    return str(generate_upload(task_name, seed, index, folder, params))
 
 
 def minutes_dataset(

@@ -300,7 +300,9 @@ def generate_episode(
     return out_dir
 
 
-def _generate_one(task: str, seed: int, index: int, inbox_task: Path, params: SynthParams) -> Path:
+def generate_upload(
+    task: str, seed: int, index: int, inbox_task: Path, params: SynthParams
+) -> Path:
     """Write into a hidden folder, rename into place, then drop the `.done` marker (ingest)."""
     name = episode_name(task, seed, index)
     partial = inbox_task / f".{name}.partial"
@@ -339,14 +341,14 @@ def generate_uploads(
     if workers <= 1 or episodes <= 1:
         paths = []
         for i in range(episodes):
-            paths.append(_generate_one(task, seed, i, inbox_task, p))
+            paths.append(generate_upload(task, seed, i, inbox_task, p))
             if on_done:
                 on_done(paths[-1])
         return paths
     paths_by_index: dict[int, Path] = {}
     with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
         futures = {
-            pool.submit(_generate_one, task, seed, i, inbox_task, p): i for i in range(episodes)
+            pool.submit(generate_upload, task, seed, i, inbox_task, p): i for i in range(episodes)
         }
         for future in as_completed(futures):
             paths_by_index[futures[future]] = future.result()
