@@ -99,6 +99,11 @@ class TaskSpec(BaseModel):
     def object_index(self, name: str) -> int:
         return [o.name for o in self.objects].index(name)
 
+    @property
+    def pushed_indices(self) -> list[int]:
+        """`pushed_objects` as indices into `objects` (what latching takes)."""
+        return [self.object_index(name) for name in self.pushed_objects]
+
     @model_serializer(mode="wrap")
     def _single_step_as_before(self, handler: SerializerFunctionWrapHandler) -> dict:
         """A single-step spec serialises without the multi-step fields: the spec is part of

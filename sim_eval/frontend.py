@@ -184,7 +184,6 @@ class RobotFrontend:
         self.task_spec, self.K, self.T_world_cam = task_spec, K, T_world_cam
         self.params = params or FrontendParams()
         self.orientation = orientation or PrincipalAxesOrientation()
-        self.names = [o.name for o in task_spec.objects]
         self.arm_valid = np.array([hand in task_spec.arms for hand in HANDS])
 
     def start(
@@ -209,9 +208,8 @@ class RobotFrontend:
             )  # fmt: skip
             self.objects.append(lifted)
         T_ref_objects = np.stack([o.T_cam_obj for o in self.objects])
-        pushed = [self.task_spec.object_index(name) for name in self.task_spec.pushed_objects]
         up = self.T_world_cam[2, :3]  # world z in the camera frame (REF)
-        self.latch = Latch(T_ref_objects, self.params.latch, pushed, up)
+        self.latch = Latch(T_ref_objects, self.params.latch, self.task_spec.pushed_indices, up)
         self.active_anchor = ActiveAnchor(self.task_spec, self.params.anchor)
         self.T_ref_objects = T_ref_objects
         movable = np.logical_or.reduce([o.mask for o in self.objects]) | arm_mask

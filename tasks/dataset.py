@@ -110,7 +110,6 @@ def latch_recording(
     n = len(gripper.valid)
     hand_valid = used_hands(gripper.valid, task_spec)
     closed = gripper.grasp_closed & hand_valid
-    pushed = [task_spec.object_index(name) for name in task_spec.pushed_objects]
     # Pushes slide perpendicular to the default up, z: the MPS world frame is gravity-aligned.
     latched = latch_objects(
         gripper.T_world_ee[first_frame:],
@@ -118,7 +117,7 @@ def latch_recording(
         hand_valid[first_frame:],
         T_world_objects,
         params.latch,
-        pushed,
+        task_spec.pushed_indices,
     )
     poses = np.broadcast_to(T_world_objects, (n, *T_world_objects.shape)).copy()
     poses[first_frame:] = latched.T_ref_objects
