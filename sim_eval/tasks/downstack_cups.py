@@ -425,14 +425,17 @@ class DownstackOracle(StepOracle):
         top = T_white[2, 3] + CUP.height_m / 2
         return make_T(R, np.array([*T_white[:2, 3], top - self.params.grasp_below_top_m + up]))
 
-    def _ee_for_white(self, T_world_ee: np.ndarray, xy: np.ndarray, rim_z: float) -> np.ndarray:
+    def _ee_for_white(
+        self, T_world_ee: np.ndarray, T_white: np.ndarray, xy: np.ndarray, rim_z: float
+    ) -> np.ndarray:
         """EE pose that holds the white cup level, its rim at `rim_z` and its axis through `xy`,
-        from where the cup sits in the gripper now (it may have tilted in the pinch)."""
-        T_ee_white = invert_T(T_world_ee) @ self.env.object_poses_world()[WHITE]
+        from where the cup (`T_white`, true) sits in the gripper now (it may have tilted in the
+        pinch)."""
+        T_ee_white = invert_T(T_world_ee) @ T_white
         R_white = T_world_ee[:3, :3] @ T_ee_white[:3, :3]
         level = Rotation.align_vectors([[0.0, 0.0, 1.0]], [R_white[:, 2]])[0].as_matrix()
-        T_white = make_T(level @ R_white, np.array([*xy, rim_z + CUP.height_m / 2]))
-        return T_white @ invert_T(T_ee_white)
+        T_goal = make_T(level @ R_white, np.array([*xy, rim_z + CUP.height_m / 2]))
+        return T_goal @ invert_T(T_ee_white)
 
     def _goal(self, name: str, T_world_ee: np.ndarray) -> np.ndarray:
         p, env = self.params, self.env
@@ -466,7 +469,7 @@ class DownstackOracle(StepOracle):
             return make_T(self._hold[:3, :3], self._hold[:3, 3] + [0.0, 0.0, rise])
         if name in ("carry", "lower"):
             clearance = p.lift_clearance_m if name == "carry" else p.place_clearance_m
-            return self._ee_for_white(T_world_ee, light[:2, 3], stack_rim + clearance)
+            return self._ee_for_white(T_world_ee, white, light[:2, 3], stack_rim + clearance)
         return make_T(self._hold[:3, :3], self._hold[:3, 3] + [0, 0, p.approach_height_m])
 
     def _arrival(self, name: str) -> OracleMotion:
