@@ -19,6 +19,7 @@ from scipy.interpolate import PchipInterpolator
 from scipy.spatial.transform import Rotation, Slerp
 
 from schemas.geometry import gram_schmidt, invert_T, make_T, transform_points
+from sim_eval.articulation import coupled_positions, hinge_angle, joint_pose
 from sim_eval.human import (
     hand_landmarks_local,
     landmarks_world,
@@ -153,6 +154,9 @@ class HandKey:
     t: float
     T_world_pinch: np.ndarray  # (4, 4)
     opening: float
+    # The segment that ends here runs at constant speed instead of minimum jerk: keys along a
+    # path (a crank's circle) that the hand follows without stopping at each one.
+    linear: bool = False
 
 
 def _min_jerk(s: np.ndarray) -> np.ndarray:
@@ -181,6 +185,22 @@ class Push:
 
 
 @dataclass(frozen=True)
+class JointDrive:
+    """An articulated part the hand moves while it holds it (sim_eval/articulation.py):
+    between `t_start_s` and `t_end_s` the joint follows the pinch point, a hinge by the pinch
+    point's angle about its axis, a slide by its travel along it; then it stays."""
+
+    joint: str
+    t_start_s: float
+    t_end_s: float
+
+
+# The rate a drive's joint is sampled at before it is interpolated to the asked times: the
+# hinge angle is unwrapped along the drive, so it must not depend on how densely it is asked.
+DRIVE_SAMPLE_HZ = 240.0
+
+
+@dataclass(frozen=True)
 class Demonstration:
     """One episode's script; query it at any times in seconds from the start."""
 
@@ -200,6 +220,7 @@ class Demonstration:
     T_body_rest: np.ndarray
     mirror_hand: bool = False
     pushes: tuple[Push, ...] = ()  # objects the hand pushes, in time order
+    drives: tuple[JointDrive, ...] = ()  # articulated parts the hand moves, in time order
 
     def num_frames(self, fps: float) -> int:
         """Frames a recording of it at `fps` holds: one at t = 0, then one every 1 / fps."""
@@ -246,7 +267,11 @@ class Demonstration:
         t = np.clip(np.asarray(t_s, dtype=np.float64), 0.0, self.duration_s)
         kt = np.array([k.t for k in self.hand_keys])
         seg = np.clip(np.searchsorted(kt, t, side="right") - 1, 0, len(kt) - 2)
-        s = _min_jerk((t - kt[seg]) / np.maximum(kt[seg + 1] - kt[seg], 1e-9))
+        raw = (t - kt[seg]) / np.maximum(kt[seg + 1] - kt[seg], 1e-9)
+        s = _min_jerk(raw)
+        linear = np.array([k.linear for k in self.hand_keys])[seg + 1]
+        if linear.any():
+            s = np.where(linear, np.clip(raw, 0.0, 1.0), s)
         P = np.stack([k.T_world_pinch[:3, 3] for k in self.hand_keys])
         pos = P[seg] + s[:, None] * (P[seg + 1] - P[seg])
         opening = np.array([k.opening for k in self.hand_keys])
@@ -281,10 +306,37 @@ class Demonstration:
         return (t >= self.t_attach_s) & (t < self.t_detach_s)
 
     # --- objects ---------------------------------------------------------------------------
+    def joint_positions(self, t_s: np.ndarray) -> dict[str, np.ndarray]:
+        """(N,) position of each articulated joint of the layout: the driven ones follow the
+        hand (`JointDrive`), the coupled ones their leader, the others stay at q0."""
+        t = np.asarray(t_s, dtype=np.float64)
+        driven: dict[str, np.ndarray] = {}
+        for drive in self.drives:
+            joint = self.layout.joint(drive.joint)
+            n = max(2, int(np.ceil((drive.t_end_s - drive.t_start_s) * DRIVE_SAMPLE_HZ)) + 1)
+            ts = np.linspace(drive.t_start_s, drive.t_end_s, n)
+            pinch = self.pinch_pose(ts)[0][:, :3, 3]
+            if joint.kind == "hinge":
+                moved = hinge_angle(joint, pinch)
+            else:
+                moved = (pinch - pinch[0]) @ np.asarray(joint.axis_world)
+            before = driven.get(joint.name, np.full(len(t), joint.q0))
+            driven[joint.name] = before + np.interp(t, ts, moved)
+        return coupled_positions(self.layout.joints, driven, len(t))
+
     def object_poses(self, t_s: np.ndarray) -> dict[str, np.ndarray]:
-        """(N, 4, 4) T_world_object per object: the held object rides in the pinch while held."""
+        """(N, 4, 4) T_world_object per object: the held object rides in the pinch while held,
+        a part on a joint moves with its joint."""
         t = np.asarray(t_s, dtype=np.float64)
         poses = {o.name: np.repeat(o.T[None], len(t), axis=0) for o in self.layout.objects}
+        if self.layout.joints:
+            q = self.joint_positions(t)
+            for joint in self.layout.joints:
+                if joint.object is not None:
+                    T0 = self.layout.object(joint.object).T
+                    poses[joint.object] = joint_pose(joint, T0, q[joint.name])
+            if self.held_object in self.layout.articulated_objects:
+                return poses  # held, it moves on its joint, not in the pinch
         held = self.grasped(t)
         T_pinch, _ = self.pinch_pose(np.where(held, t, self.t_attach_s))
         carried = T_pinch @ self.T_pinch_object
@@ -420,10 +472,12 @@ class HandScript:
         """The time of the last key (s)."""
         return self.keys[-1].t
 
-    def key(self, dt: float, pos: np.ndarray, R: np.ndarray, opening: float) -> float:
-        """A key `dt` after the last one; its time."""
+    def key(
+        self, dt: float, pos: np.ndarray, R: np.ndarray, opening: float, linear: bool = False
+    ) -> float:
+        """A key `dt` after the last one (reached at constant speed if `linear`); its time."""
         tk = (self.keys[-1].t if self.keys else 0.0) + dt
-        self.keys.append(HandKey(tk, make_T(R, pos), opening))
+        self.keys.append(HandKey(tk, make_T(R, pos), opening, linear))
         return tk
 
     def rest(self, t_s: float) -> float:
@@ -503,10 +557,12 @@ def finish_demonstration(
     t_detach_s: float,
     tl: TimelineParams,
     pushes: tuple[Push, ...] = (),
+    drives: tuple[JointDrive, ...] = (),
 ) -> Demonstration:
     """End the manipulation with the hand back at rest, hold still (E.2's FINISHED), and add
-    the head's sway and the hand's tremor; `held` rides in the pinch between attach and detach,
-    and each of `pushes` slides with the hand."""
+    the head's sway and the hand's tremor; `held` rides in the pinch between attach and detach
+    (or on its joint, an articulated part), each of `pushes` slides with the hand and each of
+    `drives` moves its joint with it."""
     rng, hp = hand.rng, hand.hp
     keys, bounds = head.keys, head.bounds
     t_done = hand.t
@@ -567,6 +623,7 @@ def finish_demonstration(
         tremor=tremor,
         T_body_rest=np.eye(4),
         pushes=pushes,
+        drives=drives,
     )
     # The resting hand's place in the body frame at the start of manipulation (sway included),
     # so that it does not jump when the keyframes take over.

@@ -13,8 +13,8 @@ lifts the objects in it, as the human side triangulates them from a sweep that n
 (appendix E.1). Lifted from the first observation instead, the bread was 2.7-4.4 cm off in 3 of
 10 seeds where the gripper hid part of it.
 `info["outcome"]` is the task check's verdict once the episode is decided (sim_eval/success.py).
-The environment also exposes the true object poses and contacts; only the scripted oracle and
-the success check read them.
+The environment also exposes the true object poses, contacts and the articulated parts' joint
+positions; only the scripted oracle, the success check and the MCAP log read them.
 """
 
 from __future__ import annotations
@@ -145,6 +145,7 @@ class RobotEnv:
         self.arm_geoms = set(np.nonzero(robot.geom_labels == 1)[0]) | set(
             np.nonzero(robot.geom_labels == 2)[0]
         )
+        self.joint_qpos = {j.name: self.model.joint(j.name).qposadr[0] for j in layout.joints}
         return self.observe()
 
     def _place_arms(self, q: dict[str, np.ndarray]) -> None:
@@ -172,6 +173,7 @@ class RobotEnv:
             R = grasp_rotation(yaw, tilt, toward)
             offset = rng.uniform(-p.start_offset_m, p.start_offset_m, 2)
             pos = anchor[:3, 3] + np.array([*offset, rng.uniform(*p.start_height_m)])
+            pos = pos + np.asarray(self.task.start_offset_m)
             result = self.ik[side].solve(make_T(R, pos), q0)
             if result.converged:
                 break
@@ -248,6 +250,11 @@ class RobotEnv:
             for name, b in self.object_bodies.items()
         }
 
+    def joint_positions(self) -> dict[str, float]:
+        """Each articulated joint's position (sim_eval/articulation.py; privileged: oracle,
+        checks and the log only)."""
+        return {name: float(self.data.qpos[adr]) for name, adr in self.joint_qpos.items()}
+
     def ik_targets(self, T_cam_ee: np.ndarray, active: np.ndarray) -> np.ndarray:
         """(2, 6) joint targets: camera-frame EE targets through each arm's hand–eye extrinsic
         to its base, then DLS IK from the last joint targets; an inactive arm holds home."""
@@ -267,7 +274,10 @@ class RobotEnv:
         """The MCAP log's `/ground_truth` message (sim_eval/mcap_log.py) for this cycle."""
         T_cam_world = invert_T(self.robot.T_world_cam)
         objects = {name: T_cam_world @ T for name, T in self.object_poses_world().items()}
-        return {"T_ref_objects": objects, "T_ref_ee": obs.T_cam_ee, "ik_error_m": self.ik_error_m}
+        truth = {"T_ref_objects": objects, "T_ref_ee": obs.T_cam_ee, "ik_error_m": self.ik_error_m}
+        if self.joint_qpos:  # a scene with articulated parts
+            truth["joint_positions"] = self.joint_positions()
+        return truth
 
     def close(self) -> None:
         if self._renderer is not None:

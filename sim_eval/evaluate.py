@@ -21,7 +21,7 @@ from collections import Counter
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, Protocol
 
@@ -158,6 +158,7 @@ class TrialResult:
     mp4: str
     mcap: str
     times_s: dict[str, float] = field(default_factory=dict)  # wall clock per loop part
+    details: dict[str, float] = field(default_factory=dict)  # the check's (`Outcome.details`)
 
 
 @dataclass
@@ -293,7 +294,7 @@ def run_trial(
             cycles += 1
             caged += int(targets.caged.any())
         outcome = info["outcome"]
-        rollout.write("/outcome", obs.time_s, asdict(outcome))
+        rollout.outcome(obs.time_s, outcome)
     video.close()
     times["physics_s"], times["render_s"] = env.times.physics_s, env.times.render_s
     return TrialResult(
@@ -306,6 +307,7 @@ def run_trial(
         mp4=str(mp4),
         mcap=str(mcap),
         times_s=times,
+        details=outcome.details,
     )
 
 

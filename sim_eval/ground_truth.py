@@ -2,7 +2,8 @@
 
 Layout:
     frames.parquet   one row per RGB frame (columns below), world = the true world frame
-    scene.json       the SceneLayout, the episode's script facts and the render settings
+    scene.json       the SceneLayout (with its articulated joints, if any), the episode's script
+                     facts and the render settings
 
 `render_ground_truth` re-renders chosen frames in the stored (rotated fisheye) image format: a
 segmentation image (ids in `scene.json` "segment_ids") and RGB with the human hidden. It is
@@ -35,8 +36,9 @@ def _fixed(width: int) -> pa.DataType:
     return pa.list_(pa.float64(), width)
 
 
-def frames_schema(object_names: Sequence[str]) -> pa.Schema:
-    """frames.parquet: poses as row-major 4x4 (16 floats), landmarks as 21x3 (63, NaN = absent)."""
+def frames_schema(object_names: Sequence[str], joint_names: Sequence[str] = ()) -> pa.Schema:
+    """frames.parquet: poses as row-major 4x4 (16 floats), landmarks as 21x3 (63, NaN = absent),
+    and each articulated joint's position (sim_eval/articulation.py) when the scene has any."""
     fields = [
         pa.field("frame_index", pa.int32()),
         pa.field("timestamp_ns", pa.int64()),  # device time, as in rgb_timestamps.csv
@@ -59,6 +61,7 @@ def frames_schema(object_names: Sequence[str]) -> pa.Schema:
             pa.field(f"{name}_T_world", _fixed(16)),
             pa.field(f"{name}_in_view", pa.bool_()),  # object centre inside the image
         ]
+    fields += [pa.field(f"{name}_q", pa.float64()) for name in joint_names]  # rad or m
     return pa.schema(fields)
 
 
@@ -66,7 +69,10 @@ def write_ground_truth(folder: Path, columns: dict[str, np.ndarray], scene: dict
     """Write frames.parquet from per-frame arrays (matrices flattened row-major) and scene.json."""
     out = folder / GROUND_TRUTH_DIR
     out.mkdir(parents=True, exist_ok=True)
-    schema = frames_schema([o["name"] for o in scene["layout"]["objects"]])
+    layout = scene["layout"]
+    schema = frames_schema(
+        [o["name"] for o in layout["objects"]], [j["name"] for j in layout.get("joints", [])]
+    )
     arrays = []
     for field in schema:
         values = np.asarray(columns[field.name])
@@ -152,6 +158,7 @@ def render_ground_truth(recording: Path, frame_indices: Sequence[int]) -> Ground
         for side in ("left", "right")
     }
     objects = {n: gt.array(f"{n}_T_world") for n in names}
+    joints = {j.name: gt.array(f"{j.name}_q") for j in gt.layout.joints}
     segs, rgbs = [], []
     try:
         for k in frame_indices:
@@ -159,6 +166,7 @@ def render_ground_truth(recording: Path, frame_indices: Sequence[int]) -> Ground
                 T_rgb[k],
                 {side: tuple(a[k] for a in arrays) for side, arrays in hands.items()},
                 {n: poses[k] for n, poses in objects.items()},
+                {n: q[k] for n, q in joints.items()},
             )
             segs.append(renderer.render_segmentation())
             rgbs.append(renderer.render_rgb(human=False))

@@ -61,8 +61,11 @@ class HeadCameraRenderer:
         self.renderer = mujoco.Renderer(self.model, render_size, render_size)
         self._head = self.model.body("head").mocapid[0]
         self._free_qpos = {
-            o.name: self.model.joint(f"{o.name}_joint").qposadr[0] for o in layout.objects
+            o.name: self.model.joint(f"{o.name}_joint").qposadr[0]
+            for o in layout.objects
+            if o.name not in layout.articulated_objects
         }
+        self._joint_qpos = {j.name: self.model.joint(j.name).qposadr[0] for j in layout.joints}
         self._seg_lut = self._segmentation_lut()
         self._option = mujoco.MjvOption()
         self._no_human = mujoco.MjvOption()
@@ -87,8 +90,10 @@ class HeadCameraRenderer:
         T_world_rgb: np.ndarray,
         hands: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]],
         object_poses: dict[str, np.ndarray],
+        joint_positions: dict[str, float] | None = None,
     ) -> None:
-        """Pose the camera, hands (side -> landmarks, elbow, shoulder; absent = hidden), objects."""
+        """Pose the camera, hands (side -> landmarks, elbow, shoulder; absent = hidden), objects
+        (those on a joint by its position, sim_eval/articulation.py)."""
         R = T_world_rgb[:3, :3] @ R_RGB_MJCAM
         quat = np.zeros(4)
         mujoco.mju_mat2Quat(quat, R.ravel())
@@ -100,7 +105,11 @@ class HeadCameraRenderer:
             self._option.geomgroup[group] = present
             if present:
                 pose_hand_bodies(self.model, self.data, side, lm, elbow, shoulder)
+        for name, q in (joint_positions or {}).items():
+            self.data.qpos[self._joint_qpos[name]] = q
         for name, T in object_poses.items():
+            if name not in self._free_qpos:
+                continue  # posed by its joint
             adr = self._free_qpos[name]
             q = np.zeros(4)
             mujoco.mju_mat2Quat(q, np.ascontiguousarray(T[:3, :3]).ravel())

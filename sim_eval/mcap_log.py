@@ -13,7 +13,10 @@ z forward, as Foxglove's camera frames are. Per cycle unless said:
 - `/ground_truth/ik_error` (humanego.IKResidual): the IK's position residual per arm;
 - `/joint_states` (humanego.JointStates), `/controller` (humanego.ControllerFlags: closed and
   caged per arm), `/actions` (humanego.Action: the executed chunk step);
-- `/outcome` (humanego.Outcome): the trial's verdict, once.
+- `/ground_truth/joints` (humanego.ArticulatedJoints): the articulated parts' joint positions
+  (sim_eval/articulation.py), only in a scene that has any;
+- `/outcome` (humanego.Outcome): the trial's verdict, once, and `/outcome/details`
+  (humanego.OutcomeDetails) beside it when the check measured any (`Outcome.details`).
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ from sim_eval.mcap_schemas import SCHEMAS
 
 if TYPE_CHECKING:
     from sim_eval.robot import RobotModel
+    from sim_eval.success import Outcome
 
 WORLD, REF = "world", "camera"
 OBJECTS = "/ground_truth/objects/"  # + object name: one pose channel per object
@@ -47,7 +51,9 @@ TOPICS = {
     "/joint_states": "humanego.JointStates",
     "/controller": "humanego.ControllerFlags",
     "/actions": "humanego.Action",
+    "/ground_truth/joints": "humanego.ArticulatedJoints",
     "/outcome": "humanego.Outcome",
+    "/outcome/details": "humanego.OutcomeDetails",
 }
 
 
@@ -125,9 +131,21 @@ class RolloutLog:
             message = {"timestamp": stamp, "frame_id": REF, "pose": _pose(T)}
             self.write(OBJECTS + name, time_s, message)
         self.write("/ground_truth/ik_error", time_s, {"ik_error_m": truth["ik_error_m"]})
+        if "joint_positions" in truth:
+            joints = truth["joint_positions"]
+            message = {"name": list(joints), "position": list(joints.values())}
+            self.write("/ground_truth/joints", time_s, message)
         if self._cycle % self.camera_every == 0:
             self._camera(time_s, stamp, rgb)
         self._cycle += 1
+
+    def outcome(self, time_s: float, outcome: Outcome) -> None:
+        """The trial's verdict, and what the check measured of it when it measured anything."""
+        verdict = {"success": outcome.success, "failure_mode": outcome.failure_mode,
+                   "time_s": outcome.time_s}  # fmt: skip
+        self.write("/outcome", time_s, verdict)
+        if outcome.details:
+            self.write("/outcome/details", time_s, {"details": outcome.details})
 
     def _camera(self, time_s: float, stamp: dict[str, int], rgb: np.ndarray) -> None:
         ok, jpeg = cv2.imencode(

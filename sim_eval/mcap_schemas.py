@@ -79,6 +79,19 @@ _OURS = (
         {"ik_error_m": _per_arm(_NUMBER, "Position residual, metres")},
     ),
     _ours(
+        "humanego.ArticulatedJoints",
+        "What the policy does not see: each articulated part's joint position, every control"
+        " cycle (a scene with articulated parts only)",
+        {
+            "name": {"type": "array", "items": {"type": "string"}, "description": "Joint names"},
+            "position": {
+                "type": "array",
+                "items": _NUMBER,
+                "description": "Joint positions in name order: radians (hinge), metres (slide)",
+            },
+        },
+    ),
+    _ours(
         "humanego.Outcome",
         "The trial's verdict, once at its end",
         {
@@ -86,6 +99,11 @@ _OURS = (
             "failure_mode": {"type": ["string", "null"], "description": "Null on success"},
             "time_s": {"type": "number", "description": "Simulated time of the verdict"},
         },
+    ),
+    _ours(
+        "humanego.OutcomeDetails",
+        "What the success check measured of the verdict (e.g. the revolutions reached)",
+        {"details": {"type": "object", "additionalProperties": _NUMBER}},
     ),
 )
 

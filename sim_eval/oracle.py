@@ -101,9 +101,21 @@ def chunk_towards(
     frac = np.minimum(1.0, k / duration_s)
     pos_world = T_world_ee[:3, 3] + frac[:, None] * delta
     R_world = T_world_ee[:3, :3] @ Rotation.from_rotvec(frac[:, None] * rotvec).as_matrix()
-    T_cam_world = invert_T(T_world_cam)
+    return chunk_along(obs, T_world_cam, side, pos_world, R_world, closed)
 
-    K = p.chunk_size
+
+def chunk_along(
+    obs: RobotObservation,
+    T_world_cam: np.ndarray,
+    side: int,
+    pos_world: np.ndarray,
+    R_world: np.ndarray,
+    closed: bool,
+) -> ScriptedChunk:
+    """A chunk that moves arm `side` along the world poses `pos_world` (K, 3), `R_world`
+    (K, 3, 3) and holds the other arm where it is; the grasp channel is `closed` throughout."""
+    T_cam_world = invert_T(T_world_cam)
+    K = len(pos_world)
     positions = np.repeat(obs.T_cam_ee[None, :, :3, 3], K, axis=0)
     rotations = np.repeat(obs.T_cam_ee[None, :, :3, :3], K, axis=0)
     positions[:, side] = pos_world @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
@@ -197,5 +209,10 @@ class StepOracle:
         T_world_ee = T_world_cam @ obs.T_cam_ee[self.side]
         self._advance(obs, T_world_ee, self._goal(self.phase, T_world_ee))
         goal = self._goal(self.phase, T_world_ee)
+        return self._chunk(obs, T_world_ee, goal)
+
+    def _chunk(self, obs: RobotObservation, T_world_ee: np.ndarray, goal: np.ndarray):
+        """The current step's chunk: straight towards its goal (a task may follow a path)."""
         motion = self._motion(self.phase)
+        T_world_cam = self.env.robot.T_world_cam
         return chunk_towards(obs, T_world_cam, self.side, T_world_ee, goal, self.closing, motion)

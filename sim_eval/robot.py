@@ -139,7 +139,6 @@ class RobotModel:
     height: int
     geom_labels: np.ndarray  # (ngeom,) segmentation label per geom
     object_geoms: dict[str, np.ndarray]  # task object -> geom ids (visual and proxy)
-    object_qpos: dict[str, int]  # free-joint qpos address per task object
 
     def T_base_cam(self, side: str) -> np.ndarray:
         """The hand–eye extrinsic of one arm: camera frame -> arm base frame."""
@@ -272,5 +271,4 @@ def build_robot_model(
         height=p.height,
         geom_labels=labels,
         object_geoms=object_geoms,
-        object_qpos={n: model.joint(f"{n}_joint").qposadr[0] for n in names},
     )

@@ -18,10 +18,11 @@ from functools import cache
 
 import mujoco
 import numpy as np
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, SerializerFunctionWrapHandler, model_serializer
 
 from schemas.errors import HumanEgoError
 from schemas.geometry import make_T, matrix_to_quat_xyzw
+from sim_eval.articulation import ArticulatedJoint, couple
 
 TABLE_SIZE_XY = (1.4, 0.9)  # metres
 TABLE_THICKNESS = 0.04
@@ -91,9 +92,26 @@ class SceneLayout(BaseModel):
     distractors_xy: list[tuple[float, float]] = []
     condition: SceneCondition = SceneCondition()
     texture_seed: int = 0
+    joints: list[ArticulatedJoint] = []  # articulated parts (sim_eval/articulation.py)
 
     def object(self, name: str) -> ObjectLayout:
         return next(o for o in self.objects if o.name == name)
+
+    def joint(self, name: str) -> ArticulatedJoint:
+        return next(j for j in self.joints if j.name == name)
+
+    @property
+    def articulated_objects(self) -> set[str]:
+        """The objects a joint moves (they have no free joint)."""
+        return {j.object for j in self.joints if j.object is not None}
+
+    @model_serializer(mode="wrap")
+    def _without_joints_as_before(self, handler: SerializerFunctionWrapHandler) -> dict:
+        """A scene without articulated parts serialises as before (scene.json, records)."""
+        data = handler(self)
+        if not self.joints:
+            data.pop("joints", None)
+        return data
 
 
 def uniform(rng: np.random.Generator, bounds: tuple[float, float]) -> float:
@@ -240,6 +258,9 @@ def build_scene_spec(
             rgba=[0.2, 0.25, 0.7, 1] if i % 2 else [0.6, 0.15, 0.45, 1],
         )
     add_objects(spec, layout)  # after the background: geom order is contact order
+    for joint in layout.joints:
+        if joint.follows is not None:
+            couple(spec, joint)
 
     az = np.deg2rad(cond.light_azimuth_deg)
     key = cond.light_intensity * 0.7

@@ -8,7 +8,7 @@ environment, never the policy's inputs.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Protocol
 
 if TYPE_CHECKING:
@@ -20,6 +20,9 @@ class Outcome:
     success: bool
     failure_mode: str | None  # one of the task's `SimTask.failure_modes`; None on success
     time_s: float
+    # What the check measured of the verdict, for the trial's record (e.g. Adjust Table's
+    # revolutions when the grasp slipped); empty for most tasks.
+    details: dict[str, float] = field(default_factory=dict)
 
 
 class SuccessCheck(Protocol):

@@ -109,6 +109,7 @@ def _render_frames(
     T_world_rgb: np.ndarray,
     hands: dict[str, np.ndarray],
     objects: dict[str, np.ndarray],
+    joints: dict[str, np.ndarray],
     progress: Callable[[], None] | None,
 ) -> Iterator[np.ndarray]:
     """Stored frames in order, rendered in a second thread so that encoding overlaps rendering.
@@ -135,6 +136,7 @@ def _render_frames(
                             )
                         },
                         {name: poses[k] for name, poses in objects.items()},
+                        {name: q[k] for name, q in joints.items()},
                     )
                     frames.put(renderer.render_rgb())
             finally:
@@ -200,6 +202,7 @@ def generate_episode(
     T_world_device = T_world_rgb @ invert_T(T_dev_rgb)
     hands = _hands_at(demo, t_rgb)
     objects = demo.object_poses(t_rgb)
+    joints = demo.joint_positions(t_rgb) if layout.joints else {}
     names = [o.name for o in layout.objects]
     lm_in_view = _in_view(camera, T_world_rgb, hands["right_landmarks_world"])
     phases = demo.phase_at(t_rgb)
@@ -224,6 +227,8 @@ def generate_episode(
         columns[f"{name}_in_view"] = _in_view(camera, T_world_rgb, objects[name][:, None, :3, 3])[
             :, 0
         ]
+    for name, q in joints.items():
+        columns[f"{name}_q"] = q
 
     # --- MPS outputs with noise -----------------------------------------------------------------
     noise_rng = np.random.default_rng(np.random.SeedSequence([seed, 1]))
@@ -270,7 +275,7 @@ def generate_episode(
     def make_renderer() -> HeadCameraRenderer:
         return HeadCameraRenderer(sim, layout, calibration_json, p.width, p.render_size, p.fovy_deg)
 
-    images = _render_frames(make_renderer, T_world_rgb, hands, objects, progress)
+    images = _render_frames(make_renderer, T_world_rgb, hands, objects, joints, progress)
     written = frames_format.write_rgb_video(out_dir, images, p.fps, crf=p.crf, preset=p.preset)
     if written != num_frames:
         raise RuntimeError(f"rendered {written} frames, expected {num_frames}")
@@ -295,6 +300,11 @@ def generate_episode(
         scene["push_ns"] = [
             [push.object, t0_ns + int(push.t_start_s * 1e9), t0_ns + int(push.t_end_s * 1e9)]
             for push in demo.pushes
+        ]
+    if demo.drives:  # the articulated parts the hand moves: (joint, start, end)
+        scene["drive_ns"] = [
+            [drive.joint, t0_ns + int(drive.t_start_s * 1e9), t0_ns + int(drive.t_end_s * 1e9)]
+            for drive in demo.drives
         ]
     write_ground_truth(out_dir, columns, scene)
     return out_dir

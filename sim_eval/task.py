@@ -44,6 +44,9 @@ class SimTask:
     make_check: Callable[[], SuccessCheck]  # a fresh success check per episode
     failure_modes: tuple[str, ...]  # the check's named failures, in report order
     conditions: tuple[str, ...] = tuple(CONDITIONS)  # the section 4.3 conditions it supports
+    # Where the arm's random start region sits (sim_eval/env.py EnvParams: above the anchor),
+    # moved by this world offset: a handle under a table top is approached from in front.
+    start_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     @property
     def name(self) -> str:
