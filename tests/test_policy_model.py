@@ -14,7 +14,7 @@ from tasks.policy.flow_matching import (
     sample_chunk,
     training_loss,
 )
-from tasks.policy.model import PolicyModel
+from tasks.policy.model import PolicyModel, conv_patch_embedding
 from tasks.policy.processor import Normalizer
 
 TINY = {"layers": 1, "heads": 2, "width": 32, "dropout": 0.0, "encoder_layers": 1}
@@ -48,6 +48,22 @@ def test_reused_context_plans_exactly_like_reencoding_every_step(batch):
             t = torch.full((x.shape[0],), i / 20)
             x = x + model.velocity(x, t, model.encode_context(batch)) / 20
     torch.testing.assert_close(reused, x, rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("patch_size", [40, 16, 36])  # 36 divides neither side: a cropped edge
+def test_patch_matmul_equals_the_patch_convolution_and_its_gradient(batch, patch_size):
+    torch.manual_seed(0)
+    model = PolicyModel(ModelConfig(**TINY, patch_size=patch_size))
+    image = batch["observation.image"]
+    fast, slow = model.embed_patches(image), conv_patch_embedding(model, image)
+    torch.testing.assert_close(fast, slow, rtol=1e-5, atol=1e-4)
+    grads = []
+    for out in (fast, slow):
+        model.zero_grad()
+        (out * torch.linspace(-1, 1, out.shape[-1])).square().sum().backward()
+        grads.append((model.patch.weight.grad.clone(), model.patch.bias.grad.clone()))
+    for a, b in zip(*grads, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-3)
 
 
 def test_every_head_and_ablation_switch_runs_and_masks(batch):

@@ -198,9 +198,7 @@ class PolicyModel(nn.Module):
             valid.append(obs["observation.ict_mask"])
             spotlight.append(torch.zeros(obs["observation.ict_mask"].shape, device=device))
         if self.cfg.use_image:
-            image = obs["observation.image"].permute(0, 3, 1, 2).float().div_(255.0)
-            image = (image - IMAGE_MEAN) / IMAGE_STD
-            patches = self.patch(image).flatten(2).transpose(1, 2)  # (B, rows * cols, D)
+            patches = self.embed_patches(obs["observation.image"])
             tokens.append(patches + self.image_pos + self.stream[2])
             valid.append(torch.ones(patches.shape[:2], dtype=torch.bool, device=device))
             spotlight.append(self._spotlight(obs))
@@ -213,6 +211,28 @@ class PolicyModel(nn.Module):
         cross_bias = pad_bias + torch.cat(spotlight, dim=1)[:, None, None, :]
         kv = [layer.cross_attn.keys_values(x) for layer in self.decoder]
         return Context(tokens=x, pad_bias=pad_bias, cross_bias=cross_bias, cross_kv=kv)
+
+    def embed_patches(self, image: Tensor) -> Tensor:
+        """(B, H, W, 3) uint8 -> (B, rows * cols, D): `conv_patch_embedding`, computed as one
+        matmul of the raw patches with the standardisation folded into the weights. A
+        convolution whose stride is its size is a matmul over non-overlapping patches, and
+        standardising by scalars is affine: this skips three float passes over the image and
+        oneDNN's slow backward for large kernels (docs/results.md, "Training step")."""
+        P, D = self.cfg.patch_size, self.cfg.width
+        B, rows, cols = image.shape[0], POLICY_IMAGE_HEIGHT // P, POLICY_IMAGE_WIDTH // P
+        # (x / 255 - mean) / std = scale * x + shift, per pixel value x.
+        scale, shift = 1.0 / (255.0 * IMAGE_STD), -IMAGE_MEAN / IMAGE_STD
+        patches = (
+            image[:, : rows * P, : cols * P]
+            .reshape(B, rows, P, cols, P * 3)
+            .transpose(2, 3)
+            .reshape(B * rows * cols, P * P * 3)
+            .float()
+        )
+        weight = self.patch.weight  # (D, 3, P, P), laid out as the patches: (D, P, P, 3)
+        folded = (weight * scale).permute(0, 2, 3, 1).reshape(D, P * P * 3)
+        bias = self.patch.bias + shift * weight.sum((1, 2, 3))
+        return torch.addmm(bias, patches, folded.t()).view(B, rows * cols, D)
 
     def _spotlight(self, obs: dict[str, Tensor]) -> Tensor:
         """(B, patches) log w(u, v) of eq. region_attention; 0 when off or no anchor."""
@@ -247,3 +267,11 @@ class PolicyModel(nn.Module):
         if self.latent is not None:
             out["future_hands"] = self.latent(pooled).view(B, 2, TOKEN_DIM)
         return out
+
+
+def conv_patch_embedding(model: PolicyModel, image: Tensor) -> Tensor:
+    """The definition `PolicyModel.embed_patches` computes faster: the patch convolution of the
+    standardised image (tests/test_policy_model.py; the baseline of `humanego bench
+    train_step`)."""
+    x = (image.permute(0, 3, 1, 2).float() / 255.0 - IMAGE_MEAN) / IMAGE_STD
+    return model.patch(x).flatten(2).transpose(1, 2)

@@ -25,7 +25,7 @@ import torch
 
 from schemas.errors import HumanEgoError
 from tasks.policy.checkpoint import CHECKPOINT, STATE, load_training_state, save_checkpoint
-from tasks.policy.config import PolicyConfig
+from tasks.policy.config import PolicyConfig, TrainConfig
 from tasks.policy.data import (
     EpochBatches,
     PolicyData,
@@ -78,6 +78,18 @@ def _autocast(device: torch.device):
 
 def _to(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
     return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+def new_optimizer(model: PolicyModel, tc: TrainConfig) -> torch.optim.AdamW:
+    """AdamW in one fused kernel per step rather than a dozen ops per parameter tensor: the
+    same update, 1.1x a `cpu-small` step on CPU (`humanego bench train_step`)."""
+    return torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay, fused=True)
+
+
+@torch.no_grad()
+def update_ema(ema: PolicyModel, model: PolicyModel, decay: float) -> None:
+    """ema <- decay * ema + (1 - decay) * model, every parameter in one foreach call."""
+    torch._foreach_lerp_(list(ema.parameters()), list(model.parameters()), 1 - decay)
 
 
 @torch.no_grad()
@@ -162,7 +174,7 @@ def fit_policy(
     torch.manual_seed(tc.seed)
     model = PolicyModel(cfg.model).to(device)
     ema = copy.deepcopy(model).requires_grad_(False)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    optimizer = new_optimizer(model, tc)
     step, metrics = 0, []
     if (run_dir / CHECKPOINT / STATE).is_file():
         state = load_training_state(run_dir, model, ema, optimizer)
@@ -223,10 +235,7 @@ def fit_policy(
             torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
             optimizer.step()
             # EMA with the usual warm-up, so early checkpoints are not dominated by the init.
-            decay = min(tc.ema_decay, (1 + step) / (10 + step))
-            with torch.no_grad():
-                for e, p in zip(ema.parameters(), model.parameters(), strict=True):
-                    e.lerp_(p, 1 - decay)
+            update_ema(ema, model, min(tc.ema_decay, (1 + step) / (10 + step)))
             step += 1
             losses.append(float(loss.detach()))
             if on_step is not None:
