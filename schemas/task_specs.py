@@ -192,7 +192,32 @@ DOWNSTACK_CUPS = TaskSpec(
     max_episode_s=45.0,
 )
 
-_TASK_SPECS: dict[str, TaskSpec] = {spec.name: spec for spec in (SERVE_BREAD, DOWNSTACK_CUPS)}
+# Appendix D.2, Adjust Table: one red crank handle on a lift table (issue 32); its crank's
+# angle, an articulated joint, is the success check's, not an entity's.
+ADJUST_TABLE = TaskSpec(
+    name="adjust_table",
+    description=(
+        "Grasp the handle of the lift table's crank and turn it counter-clockwise three full"
+        " revolutions without letting go."
+    ),
+    objects=[
+        ObjectSpec(
+            name="crank_handle",
+            prompt="red crank handle",
+            appearance=AppearanceHint(
+                hsv_low=(0, 150, 80), hsv_high=(7, 255, 255), min_area_frac=0.0003
+            ),
+        )
+    ],
+    anchor="crank_handle",
+    arms=["right"],
+    scene="adjust_table",
+    max_episode_s=45.0,
+)
+
+_TASK_SPECS: dict[str, TaskSpec] = {
+    spec.name: spec for spec in (SERVE_BREAD, DOWNSTACK_CUPS, ADJUST_TABLE)
+}
 assert DEFAULT_TASK in _TASK_SPECS
 
 # A flow parameter naming a task (or none): a deployment's form lists the built-in tasks

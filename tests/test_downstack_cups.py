@@ -166,11 +166,12 @@ def test_the_deployment_forms_offer_every_registered_task():
     from flows.preprocess import preprocess
     from flows.retrain import retrain_and_evaluate
 
+    tasks = {"serve_bread", "downstack_cups", "adjust_table"}
     schema = parameter_schema(retrain_and_evaluate.fn).model_dump()
-    assert {"serve_bread", "downstack_cups"} <= set(schema["properties"]["task"]["enum"])
+    assert tasks <= set(schema["properties"]["task"]["enum"])
     # Preprocessing lists them but takes a lab's declared task too (no enum to enforce).
     task = parameter_schema(preprocess.fn).model_dump()["properties"]["task"]
-    assert {"serve_bread", "downstack_cups"} <= set(task["examples"]) and "enum" not in task
+    assert tasks <= set(task["examples"]) and "enum" not in task
     schema = parameter_schema(evaluate.fn).model_dump()
     task = schema["definitions"]["EvalParams"]["properties"]["task"]
-    assert {"serve_bread", "downstack_cups"} <= set(task["enum"])
+    assert tasks <= set(task["enum"])

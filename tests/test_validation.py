@@ -80,7 +80,9 @@ def test_tracked_fraction_threshold_is_configurable(aria_upload: Path, tmp_path:
 def test_unknown_task_is_rejected(aria_upload: Path) -> None:
     with pytest.raises(
         UnknownTaskError,
-        match="unknown task 'fold_laundry': expected one of downstack_cups, serve_bread",
+        match=(
+            "unknown task 'fold_laundry': expected one of adjust_table, downstack_cups, serve_bread"
+        ),
     ):
         validate_recording(aria_upload, "fold_laundry")
 
