@@ -1,10 +1,16 @@
-"""Preprocessing cost per minute of recording, against bare frame decoding of the same recording.
+"""Preprocessing cost per minute of recording, against bare frame decoding of the same recording
+and against a real Aria frame's decode.
 
 Times each stage's task body (load inputs, compute, write the artefact) on one recording, the
 bare decode of its frames (`Recording.iter_frames`, nothing else) as the baseline (DESIGN.md 8),
 then the whole flow through Prefect twice in a fresh data dir: cold, and unchanged (all cache
 hits). Default input: one synthetic Serve Bread episode of about 60 s (the scripted
 demonstration with a 40 s final hold), generated first.
+
+The synthetic recording is a 704x704 H.264 file that decodes in well under a millisecond a frame;
+a real Aria Gen1 recording decodes 1408x1408 JPEG frames from VRS. The real floor is measured in
+the same run on `../shared/testdata`'s sample VRS (issue 33), and every stage's cost per frame
+is printed against it as well: what preprocessing adds beyond decoding, per real frame.
 Run: `.venv/bin/python -m benchmarks.bench_preprocess [RECORDING_PATH]`.
 """
 
@@ -12,6 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import statistics
 import sys
 import tempfile
 import time
@@ -19,6 +26,29 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+
+
+SAMPLE_VRS = Path("../shared/testdata/aria/gen1/aria_everyday_activities_test_data/recording.vrs")
+
+
+def real_frame_decode_s(vrs: Path = SAMPLE_VRS, passes: int = 5) -> float:
+    """Median seconds to read and decode one RGB frame of a real Aria VRS (stream 214-1, the
+    reader `tasks/recordings/aria.py` uses), over `passes` passes of its frames."""
+    from projectaria_tools.core import data_provider
+    from projectaria_tools.core.stream_id import StreamId
+
+    from tasks.recordings.aria import RGB_STREAM_ID
+
+    provider = data_provider.create_vrs_data_provider(str(vrs))
+    stream = StreamId(RGB_STREAM_ID)
+    count = provider.get_num_data(stream)
+    per_frame = []
+    for _ in range(passes):
+        start = time.perf_counter()
+        for index in range(count):
+            provider.get_image_data_by_index(stream, index)[0].to_numpy_array()
+        per_frame.append((time.perf_counter() - start) / count)
+    return statistics.median(per_frame)
 
 
 def _timed(fn, *args):
@@ -92,10 +122,24 @@ def main(argv: list[str] | None = None) -> None:
         "visual (inpaint, render)": t_visual,
         "dataset (Parquet, stats)": t_dataset,
     }
-    for name, seconds in times.items():
-        print(f"{name:<28}{seconds:8.2f} s {seconds / minutes:8.1f} s/min {seconds / bare_s:6.2f}x")
+    real_s = real_frame_decode_s()
+    frames = recording.metadata.num_frames
+    print(
+        f"real Aria frame decode: {real_s * 1e3:.1f} ms a frame (1408x1408 JPEG from VRS,"
+        f" {SAMPLE_VRS.name}); columns: total, per minute, x bare decode, ms a frame, x real decode"
+    )
+    for name, seconds in {**times, "all stages": sum(times.values())}.items():
+        per_frame = seconds / frames
+        print(
+            f"{name:<28}{seconds:8.2f} s {seconds / minutes:8.1f} s/min {seconds / bare_s:6.2f}x"
+            f" {per_frame * 1e3:7.2f} ms {per_frame / real_s:6.2f}x"
+        )
     total = sum(times.values())
-    print(f"{'all stages':<28}{total:8.2f} s {total / minutes:8.1f} s/min {total / bare_s:6.2f}x")
+    beyond = (total - bare_s) / frames
+    print(
+        f"beyond decode: {beyond * 1e3:.2f} ms a frame = {beyond / real_s:.2f}x a real frame's"
+        " decode (target <= 0.5x)"
+    )
 
     os.environ["HUMANEGO_DATA_DIR"] = str(work / "flow")
     settings = get_settings()

@@ -189,6 +189,8 @@ class PlateInpainter:
         fallback: Inpainter | None = None,
     ) -> None:
         self.plates = [BackgroundPlate(p.image, _shrink(p.valid), p.view) for p in plates]
+        poses = np.array([p.view.T_world_cam for p in self.plates]).reshape(-1, 4, 4)
+        self._plate_centres, self._plate_rotations = poses[:, :3, 3], poses[:, :3, :3]
         self.plane = plane
         self.max_plates = params.max_plates
         self.near_m = params.plate_near_m
@@ -199,8 +201,14 @@ class PlateInpainter:
             log.warning("no background plates: pixels the memory lacks fall back to OpenCV")
 
     def _sources(self, view: CameraView) -> list[BackgroundPlate]:
-        plates = sorted(self.plates, key=lambda plate: _view_distance(plate.view, view))
-        return ([self.memory] if self.memory else []) + plates[: self.max_plates]
+        """The memory, then the `max_plates` plates nearest the view (`_view_distance`, all
+        plates at once: one call per plate per frame was a fifth of the visual stage)."""
+        T = view.T_world_cam
+        distance = np.linalg.norm(self._plate_centres - T[:3, 3], axis=1) + rotation_angle(
+            self._plate_rotations, T[:3, :3]
+        )
+        nearest = np.argsort(distance, kind="stable")[: self.max_plates]
+        return ([self.memory] if self.memory else []) + [self.plates[i] for i in nearest]
 
     def _sample(self, plate: BackgroundPlate, view: CameraView, uv: np.ndarray):
         """Colours (M, 3) and a validity flag (M,) of the plate at the plane points seen by
@@ -236,9 +244,9 @@ class PlateInpainter:
         H = plane_homography(view, memory.view, self.plane)
         size = (image.shape[1], image.shape[0])
         warped = cv2.warpPerspective(image, H, size, flags=cv2.INTER_LINEAR)
-        fresh = cv2.warpPerspective(seen.astype(np.uint8), H, size, flags=cv2.INTER_NEAREST) > 0
-        np.copyto(memory.image, warped, where=fresh[..., None])
-        np.logical_or(memory.valid, fresh, out=memory.valid)
+        fresh = cv2.warpPerspective(seen.astype(np.uint8), H, size, flags=cv2.INTER_NEAREST)
+        cv2.copyTo(warped, fresh, memory.image)  # in place, where fresh is non-zero
+        np.logical_or(memory.valid, fresh.view(bool), out=memory.valid)
 
     def forget(self, points_world: np.ndarray, radius_m: float) -> None:
         """Background seen within `radius_m` of these (P, 3) points is stale (an object stood
