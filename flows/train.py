@@ -25,11 +25,14 @@ from storage.training_runs import (
 )
 from tasks.artifacts import artifact_key, training_markdown
 from tasks.policy.config import resolve_config
+from tasks.policy.distributed import check_nproc
 from tasks.policy.train import code_version, fit_policy
 
 
 @task(name="fit-policy", cache_policy=NO_CACHE)
-def fit_policy_task(dataset_id: str, profile: str, overrides: list[str], run_id: str) -> str:
+def fit_policy_task(
+    dataset_id: str, profile: str, overrides: list[str], run_id: str, nproc: int = 1
+) -> str:
     settings = get_settings()
     cfg = resolve_config(profile, overrides)
     run_dir = settings.path("runs") / run_id
@@ -53,7 +56,12 @@ def fit_policy_task(dataset_id: str, profile: str, overrides: list[str], run_id:
 
         try:
             result = fit_policy(
-                dataset.path, cfg, run_dir, on_step=on_step, on_checkpoint=on_checkpoint
+                dataset.path,
+                cfg,
+                run_dir,
+                on_step=on_step,
+                on_checkpoint=on_checkpoint,
+                nproc=nproc,
             )
         except BaseException as error:
             finish_run(registry, run_id, error=f"{type(error).__name__}: {error}")
@@ -76,11 +84,18 @@ def publish_training_task(run_id: str) -> None:
 
 
 @flow(name="train")
-def train(dataset_id: str, profile: str = "cpu-small", overrides: list[str] | None = None) -> str:
+def train(
+    dataset_id: str,
+    profile: str = "cpu-small",
+    overrides: list[str] | None = None,
+    nproc: int = 1,
+) -> str:
     """Train a policy on a registered dataset (`overrides`: key=value config changes, as
-    `humanego train --set`); returns the run id."""
-    resolve_config(profile, overrides)  # bad overrides fail before anything is registered
+    `humanego train --set`; `nproc`: DDP processes on this machine, as `--nproc`); returns the
+    run id."""
+    # Bad overrides or process counts fail before anything is registered.
+    check_nproc(nproc, resolve_config(profile, overrides))
     run_id = new_run_id()
-    fit_policy_task(dataset_id, profile, list(overrides or []), run_id)
+    fit_policy_task(dataset_id, profile, list(overrides or []), run_id, nproc)
     publish_training_task(run_id)
     return run_id

@@ -18,16 +18,26 @@ def train_command(
     dataset: str = typer.Option(..., "--dataset", help="a registered dataset id"),
     profile: str = typer.Option("cpu-small", "--profile", help="paper | cpu-small"),
     overrides: list[str] = overrides_option(),
+    nproc: int = typer.Option(
+        1, "--nproc", help="DDP processes on this machine (under torchrun: leave it out)"
+    ),
 ) -> None:
     """Train a flow-matching policy on a dataset; prints the run id and its checkpoint."""
+    from tasks.policy.distributed import check_nproc, torchrun_rank
+
+    if torchrun_rank() != 0:  # the job, and every write, are rank 0's (README: several machines)
+        from tasks.policy.train import fit_policy_worker
+
+        fit_policy_worker()
+        return
     from flows.service.local_server import use_server
     from flows.train import train
     from storage.training_runs import training_run
     from tasks.policy.config import resolve_config
 
-    resolve_config(profile, overrides)  # a bad key or value fails here, in one line
+    check_nproc(nproc, resolve_config(profile, overrides))  # bad input fails here, in one line
     with use_server():
-        run_id = train(dataset_id=dataset, profile=profile, overrides=overrides)
+        run_id = train(dataset_id=dataset, profile=profile, overrides=overrides, nproc=nproc)
     with open_registry() as registry:
         run = training_run(registry, run_id)
     last = run.metrics[-1] if run.metrics else {}

@@ -93,14 +93,28 @@ def load_weights(path: Path, which: str = "ema") -> dict[str, torch.Tensor]:
     return load_file(checkpoint_dir(path) / f"{which}.safetensors")
 
 
-def load_training_state(
-    path: Path, model: torch.nn.Module, ema: torch.nn.Module, optimizer: torch.optim.Optimizer
+def read_training_state(path: Path) -> dict[str, Any]:
+    """What a resume needs, as CPU tensors and JSON: `model`, `ema` and `optimizer` tensors and
+    `state` (state.json). Rank 0 reads it and sends it to the other ranks of a DDP run."""
+    folder = checkpoint_dir(path)
+    return {
+        "state": read_state(folder),
+        "model": load_file(folder / "model.safetensors"),
+        "ema": load_file(folder / "ema.safetensors"),
+        "optimizer": load_file(folder / "optimizer.safetensors"),
+    }
+
+
+def restore_training_state(
+    saved: dict[str, Any],
+    model: torch.nn.Module,
+    ema: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
 ) -> dict[str, Any]:
     """Restore raw weights, EMA weights and optimiser state in place; return state.json."""
-    folder = checkpoint_dir(path)
-    state = read_state(folder)
-    model.load_state_dict(load_file(folder / "model.safetensors"))
-    ema.load_state_dict(load_file(folder / "ema.safetensors"))
+    state = dict(saved["state"])
+    model.load_state_dict(saved["model"])
+    ema.load_state_dict(saved["ema"])
     groups = state.pop("optimizer_param_groups")
-    load_optimizer(optimizer, load_file(folder / "optimizer.safetensors"), groups)
+    load_optimizer(optimizer, saved["optimizer"], groups)
     return state

@@ -232,40 +232,69 @@ def _colour_matrix(hue_deg: float, saturation: float) -> np.ndarray:
     return (gray + saturation * (rot - gray)).astype(np.float32)
 
 
-def photometric(image: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
-    """Brightness, contrast, gamma (one LUT), hue and saturation, pixel noise; grayscale."""
+@dataclass(frozen=True)
+class ImageAugment:
+    """One sample's image augmentation, drawn apart from the pixel work: a DDP rank draws its
+    whole batch's (the stream a 1-process run draws) and applies only its own rows'."""
+
+    box: tuple[int, int, int, int]  # random_crop_box
+    levels: np.ndarray | None  # (256,) uint8 LUT: brightness, contrast, gamma; None: no colour
+    colour: np.ndarray | None  # (3, 3) hue and saturation (_colour_matrix)
+    noise_at: tuple[int, int] | None  # (dy, dx): the window of the pixel-noise bank
+    grayscale: bool
+    blur: bool
+    holes: tuple[tuple[int, int, int, int], ...]  # (y, x, h, w) erased rectangles
+
+
+def draw_image_augment(rng: np.random.Generator, cfg: AugmentConfig) -> ImageAugment:
+    """Crop box; brightness, contrast, gamma, hue, saturation, pixel noise; grayscale; blur;
+    erased holes: every draw of one sample, in one fixed order."""
+    H, W = POLICY_IMAGE_HEIGHT, POLICY_IMAGE_WIDTH
+    box = random_crop_box(rng, cfg)
+    levels = colour = noise_at = None
     if rng.random() < cfg.photometric_p:
         level = np.arange(256, dtype=np.float32) / 255.0
         gamma = 1.0 + rng.uniform(-cfg.gamma, cfg.gamma)
         contrast = 1.0 + rng.uniform(-cfg.contrast, cfg.contrast)
         brightness = rng.uniform(-cfg.brightness, cfg.brightness)
         level = (level**gamma - 0.5) * contrast + 0.5 + brightness
-        image = cv2.LUT(image, np.clip(level * 255.0 + 0.5, 0, 255).astype(np.uint8))
+        levels = np.clip(level * 255.0 + 0.5, 0, 255).astype(np.uint8)
         hue = rng.uniform(-cfg.hue_deg, cfg.hue_deg)
-        image = cv2.transform(image, _colour_matrix(hue, rng.uniform(*cfg.saturation)))
+        colour = _colour_matrix(hue, rng.uniform(*cfg.saturation))
         if cfg.pixel_noise > 0:
-            bank = _noise_bank(cfg.pixel_noise)
-            dy = int(rng.integers(0, POLICY_IMAGE_HEIGHT))
-            dx = int(rng.integers(0, POLICY_IMAGE_WIDTH))
-            window = bank[dy : dy + POLICY_IMAGE_HEIGHT, dx : dx + POLICY_IMAGE_WIDTH]
-            image = cv2.subtract(cv2.add(image, window), _NOISE_OFFSET)
-    if rng.random() < cfg.grayscale_p:
-        image = cv2.cvtColor(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), cv2.COLOR_GRAY2RGB)
-    return image
-
-
-def blur_and_erase(image: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
-    if rng.random() < cfg.blur_p:
-        image = cv2.GaussianBlur(image, (cfg.blur_kernel, cfg.blur_kernel), 0)
+            noise_at = (int(rng.integers(0, H)), int(rng.integers(0, W)))
+    grayscale = bool(rng.random() < cfg.grayscale_p)
+    blur = bool(rng.random() < cfg.blur_p)
+    holes = []
     if rng.random() < cfg.erase_p:
-        image = image.copy() if not image.flags.writeable else image
-        H, W = image.shape[:2]
         for _ in range(int(rng.integers(cfg.erase_holes[0], cfg.erase_holes[1] + 1))):
             area = rng.uniform(*cfg.erase_area) * H * W
             aspect = math.exp(rng.uniform(math.log(0.5), math.log(2.0)))
             h = min(int(math.sqrt(area / aspect)), H)
             w = min(int(math.sqrt(area * aspect)), W)
-            y, x = int(rng.integers(0, H - h + 1)), int(rng.integers(0, W - w + 1))
+            holes.append((int(rng.integers(0, H - h + 1)), int(rng.integers(0, W - w + 1)), h, w))
+    return ImageAugment(box, levels, colour, noise_at, grayscale, blur, tuple(holes))
+
+
+def augment_image(image: np.ndarray, aug: ImageAugment, cfg: AugmentConfig) -> np.ndarray:
+    """`aug` applied to a decoded frame: crop, one LUT and one colour transform, saturating
+    uint8 noise from a fixed bank, grayscale, blur, holes."""
+    image = crop_image(image, aug.box)
+    if aug.levels is not None:
+        image = cv2.transform(cv2.LUT(image, aug.levels), aug.colour)
+        if aug.noise_at is not None:
+            dy, dx = aug.noise_at
+            window = _noise_bank(cfg.pixel_noise)[
+                dy : dy + POLICY_IMAGE_HEIGHT, dx : dx + POLICY_IMAGE_WIDTH
+            ]
+            image = cv2.subtract(cv2.add(image, window), _NOISE_OFFSET)
+    if aug.grayscale:
+        image = cv2.cvtColor(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), cv2.COLOR_GRAY2RGB)
+    if aug.blur:
+        image = cv2.GaussianBlur(image, (cfg.blur_kernel, cfg.blur_kernel), 0)
+    if aug.holes:
+        image = image.copy() if not image.flags.writeable else image
+        for y, x, h, w in aug.holes:
             image[y : y + h, x : x + w] = 0
     return image
 
@@ -382,9 +411,12 @@ def make_batch(
     frames: np.ndarray,
     rng: np.random.Generator | None,
     cfg: AugmentConfig,
+    share: slice = slice(None),
 ) -> dict[str, np.ndarray]:
     """The features (tasks/policy/features.py) at `frames` (B,): observations with their K-step
-    targets and masks; augmented if `rng`."""
+    targets and masks; augmented if `rng`. Only the rows in `share` come back (a DDP rank's,
+    tasks/policy/distributed.py), each exactly as in the whole batch: every draw is made for
+    all B samples, in one order, and only those rows' images are decoded."""
     augment = rng is not None and cfg.enabled
     B = len(frames)
     end = data.episode_end[frames][:, None]  # (B, 1)
@@ -440,38 +472,40 @@ def make_batch(
             ict_mask[:, HAND_ENTITIES, None], hands, ict[:, HAND_ENTITIES]
         )
 
-    images = np.empty((B, POLICY_IMAGE_HEIGHT, POLICY_IMAGE_WIDTH, 3), np.uint8)
+    mine = range(B)[share]
+    images = np.empty((len(mine), POLICY_IMAGE_HEIGHT, POLICY_IMAGE_WIDTH, 3), np.uint8)
     for i, row in enumerate(frames):
+        aug = draw_image_augment(rng, cfg) if augment else None
+        if i not in mine:
+            continue
         image = decode_jpeg(data, int(row))
-        if augment:
-            box = random_crop_box(rng, cfg)
-            image = blur_and_erase(photometric(crop_image(image, box), rng, cfg), rng, cfg)
-            kp[i] = crop_points(kp[i], box)  # the 2D targets move with the image
-        images[i] = image
+        if aug is not None:
+            image = augment_image(image, aug, cfg)
+            kp[i] = crop_points(kp[i], aug.box)  # the 2D targets move with the image
+        images[i - mine.start] = image
 
     hands_now = hand_positions(ict)  # after state noise: what the model sees
-    return as_batch(
-        {
-            "observation.image": images,
-            "observation.ict": ict,
-            "observation.ict_mask": ict_mask,
-            "observation.anchor_uv": kp[:, 0, TRACE_ANCHOR],
-            "observation.anchor_uv_mask": kp_mask[:, 0, TRACE_ANCHOR],
-            "observation.hand_pos": hands_now,
-            "action": norm.normalise_actions(action, hands_now),
-            "action_mask": action_mask,
-            "object_motion": norm.normalise_object_motion(anchor),
-            "object_motion_mask": anchor_mask,
-            "trace_2d": kp[:, :K],
-            "trace_2d_mask": kp_mask[:, :K] & valid[:, :K, None],
-            "future_hands": ict_all[:, K, HAND_ENTITIES],
-            "future_hands_mask": ict_mask_all[:, K, HAND_ENTITIES] & valid[:, K, None],
-        }
-    )
+    whole = {
+        "observation.ict": ict,
+        "observation.ict_mask": ict_mask,
+        "observation.anchor_uv": kp[:, 0, TRACE_ANCHOR],
+        "observation.anchor_uv_mask": kp_mask[:, 0, TRACE_ANCHOR],
+        "observation.hand_pos": hands_now,
+        "action": norm.normalise_actions(action, hands_now),
+        "action_mask": action_mask,
+        "object_motion": norm.normalise_object_motion(anchor),
+        "object_motion_mask": anchor_mask,
+        "trace_2d": kp[:, :K],
+        "trace_2d_mask": kp_mask[:, :K] & valid[:, :K, None],
+        "future_hands": ict_all[:, K, HAND_ENTITIES],
+        "future_hands_mask": ict_mask_all[:, K, HAND_ENTITIES] & valid[:, K, None],
+    }
+    return as_batch({"observation.image": images} | {k: v[share] for k, v in whole.items()})
 
 
 class EpochBatches(torch.utils.data.Dataset):
-    """Item b = batch b of an epoch: its frames and randomness depend on (seed, epoch, b) only."""
+    """Item b = batch b of an epoch: its frames and randomness depend on (seed, epoch, b) only;
+    the `share` of each one's rows (make_batch) is a DDP rank's."""
 
     def __init__(
         self,
@@ -483,8 +517,9 @@ class EpochBatches(torch.utils.data.Dataset):
         seed: int,
         epoch: int,
         train: bool,
+        share: slice = slice(None),
     ) -> None:
-        self.data, self.norm, self.cfg = data, norm, cfg
+        self.data, self.norm, self.cfg, self.share = data, norm, cfg, share
         self.seed, self.epoch, self.train = seed, epoch, train
         order = np.random.default_rng([seed, epoch]).permutation(frames) if train else frames
         count = len(order) // batch_size if train else math.ceil(len(order) / batch_size)
@@ -495,7 +530,7 @@ class EpochBatches(torch.utils.data.Dataset):
 
     def __getitem__(self, b: int) -> dict[str, torch.Tensor]:
         rng = np.random.default_rng([self.seed, self.epoch, b]) if self.train else None
-        batch = make_batch(self.data, self.norm, self.batches[b], rng, self.cfg)
+        batch = make_batch(self.data, self.norm, self.batches[b], rng, self.cfg, self.share)
         return {k: torch.from_numpy(v) for k, v in batch.items()}
 
 

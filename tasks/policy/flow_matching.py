@@ -8,6 +8,8 @@ the quantity the 0.6 threshold is applied to (no sigmoid; a predicted 0 is clear
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from torch import Tensor
 
@@ -24,44 +26,78 @@ def dimension_weights(cfg: LossConfig) -> Tensor:
     return w
 
 
-def masked_mse(pred: Tensor, target: Tensor, mask: Tensor, weights: Tensor | None = None) -> Tensor:
+MaskedMean = Callable[[Tensor, Tensor], Tensor]
+"""(sum of masked errors, element count) -> their mean. Under DDP each rank's share of the
+whole batch's mean, so that averaged gradients are the 1-process gradient
+(tasks/policy/distributed.py)."""
+
+
+def local_mean(total: Tensor, count: Tensor) -> Tensor:
+    return total / count.clamp_min(1.0)
+
+
+def masked_mse(
+    pred: Tensor,
+    target: Tensor,
+    mask: Tensor,
+    weights: Tensor | None = None,
+    mean: MaskedMean = local_mean,
+) -> Tensor:
     """Mean of (weighted) squared errors over the elements where `mask` (broadcast) is True."""
     err = (pred.float() - target).square()
     if weights is not None:
         err = err * weights
     m = mask.to(err.dtype).expand_as(err)
-    return (err * m).sum() / m.sum().clamp_min(1.0)
+    return mean((err * m).sum(), m.sum())
+
+
+FlowNoise = tuple[Tensor, Tensor]  # x0 (B, K, 20) and flow times t (B,)
+
+
+def flow_noise(shape: torch.Size, device: torch.device) -> FlowNoise:
+    """x0 ~ N(0, I) of `shape` (B, K, 20), then t ~ U(0, 1) of (B,), from the torch RNG."""
+    return torch.randn(shape, device=device), torch.rand(shape[0], device=device)
 
 
 def flow_matching_loss(
-    model: PolicyModel, ctx: Context, x1: Tensor, mask: Tensor, weights: Tensor
+    model: PolicyModel,
+    ctx: Context,
+    x1: Tensor,
+    mask: Tensor,
+    weights: Tensor,
+    mean: MaskedMean = local_mean,
+    noise: FlowNoise | None = None,
 ) -> Tensor:
-    """Velocity MSE along x_t = (1 - t) x0 + t x1 with t ~ U(0, 1), x0 ~ N(0, I)."""
-    x0 = torch.randn_like(x1)
-    t = torch.rand(x1.shape[0], device=x1.device)
+    """Velocity MSE along x_t = (1 - t) x0 + t x1; (x0, t) drawn here unless given."""
+    x0, t = flow_noise(x1.shape, x1.device) if noise is None else noise
     x_t = (1 - t[:, None, None]) * x0 + t[:, None, None] * x1
-    return masked_mse(model.velocity(x_t, t, ctx), x1 - x0, mask, weights)
+    return masked_mse(model.velocity(x_t, t, ctx), x1 - x0, mask, weights, mean)
 
 
 def training_loss(
-    model: PolicyModel, batch: dict[str, Tensor], cfg: LossConfig
+    model: PolicyModel,
+    batch: dict[str, Tensor],
+    cfg: LossConfig,
+    mean: MaskedMean = local_mean,
+    noise: FlowNoise | None = None,
 ) -> tuple[Tensor, dict[str, float]]:
     """Eq. total_loss: flow matching plus the enabled auxiliary objectives, each masked."""
     ctx = model.encode_context(batch)
     weights = dimension_weights(cfg).to(batch["action"].device)
-    fm = flow_matching_loss(model, ctx, batch["action"], batch["action_mask"], weights)
+    fm = flow_matching_loss(model, ctx, batch["action"], batch["action_mask"], weights, mean, noise)
     parts = {"fm": fm}
     aux = model.auxiliary(ctx)
     if "object_motion" in aux:
         w = torch.tensor([cfg.om_pos] * 3 + [cfg.om_rot] * 6, device=fm.device)
         mask = batch["object_motion_mask"][..., None]
-        parts["om"] = masked_mse(aux["object_motion"], batch["object_motion"], mask, w)
+        parts["om"] = masked_mse(aux["object_motion"], batch["object_motion"], mask, w, mean)
     if "trace_2d" in aux:
         mask = batch["trace_2d_mask"][..., None]
-        parts["trace"] = cfg.trace_2d * masked_mse(aux["trace_2d"], batch["trace_2d"], mask)
+        trace = masked_mse(aux["trace_2d"], batch["trace_2d"], mask, mean=mean)
+        parts["trace"] = cfg.trace_2d * trace
     if "future_hands" in aux:
         mask = batch["future_hands_mask"][..., None]
-        lc = masked_mse(aux["future_hands"], batch["future_hands"], mask)
+        lc = masked_mse(aux["future_hands"], batch["future_hands"], mask, mean=mean)
         parts["lc"] = cfg.latent_consistency * lc
     loss = sum(parts.values())
     return loss, {k: float(v.detach()) for k, v in parts.items()}

@@ -5,6 +5,8 @@ on CUDA and fp32 on CPU; a checkpoint with offline validation metrics at every e
 Reproducible and resumable: the batches of step s depend only on (seed, epoch, batch index),
 and the torch RNG (flow noise, flow times, dropout) is reseeded from (seed, step) before every
 step, so a run resumed from a checkpoint takes exactly the steps an uninterrupted run takes.
+On several processes (DDP, tasks/policy/distributed.py) a run takes the same steps, to float
+rounding, and resumes as exactly.
 """
 
 from __future__ import annotations
@@ -24,8 +26,14 @@ import numpy as np
 import torch
 
 from schemas.errors import HumanEgoError
-from tasks.policy.checkpoint import CHECKPOINT, STATE, load_training_state, save_checkpoint
-from tasks.policy.config import PolicyConfig, TrainConfig
+from tasks.policy.checkpoint import (
+    CHECKPOINT,
+    STATE,
+    read_training_state,
+    restore_training_state,
+    save_checkpoint,
+)
+from tasks.policy.config import LossConfig, PolicyConfig, TrainConfig
 from tasks.policy.data import (
     EpochBatches,
     PolicyData,
@@ -33,6 +41,15 @@ from tasks.policy.data import (
     make_batch,
     make_loader,
     validation_frames,
+)
+from tasks.policy.distributed import (
+    Ranks,
+    StepLoss,
+    check_nproc,
+    joined,
+    spawned,
+    torchrun_rank,
+    torchrun_world,
 )
 from tasks.policy.flow_matching import sample_chunk, training_loss
 from tasks.policy.metrics import chunk_metrics
@@ -150,11 +167,52 @@ def fit_policy(
     device: torch.device | None = None,
     on_step: StepCallback | None = None,
     on_checkpoint: CheckpointCallback | None = None,
+    nproc: int = 1,
 ) -> TrainResult:
-    """Train (or resume, when `run_dir` holds a checkpoint) a policy on one dataset."""
+    """Train (or resume, when `run_dir` holds a checkpoint) a policy on one dataset: in this
+    process, in `nproc` DDP processes, or as rank 0 of the group torchrun started
+    (tasks/policy/distributed.py). The callbacks run here, on rank 0."""
     device = device or default_device()
-    run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    check_nproc(nproc, cfg, device)
+    if nproc == 1 and torchrun_world() == 1:
+        return _fit(Path(dataset_dir), cfg, Path(run_dir), device, on_step, on_checkpoint)
+    if torchrun_rank() != 0:
+        raise HumanEgoError(
+            f"torchrun rank {torchrun_rank()}: fit_policy runs on rank 0; the other ranks run "
+            "tasks.policy.train.fit_policy_worker (humanego train does)"
+        )
+    group = joined(device.type) if nproc == 1 else spawned(nproc, device.type, fit_policy_worker)
+    with group as ranks:
+        ranks.from_writer({"dataset_dir": str(dataset_dir), "config": cfg.model_dump(mode="json")})
+        result = _fit(
+            Path(dataset_dir), cfg, Path(run_dir), ranks.device, on_step, on_checkpoint, ranks
+        )
+    assert result is not None  # rank 0 writes
+    return result
+
+
+def fit_policy_worker(device_type: str | None = None) -> None:
+    """A rank other than 0 (spawned by `fit_policy`, or started by torchrun): join the group,
+    take the job (dataset path, config) from rank 0 and train; it never writes a file."""
+    with joined(device_type or default_device().type) as ranks:
+        job = ranks.from_writer(None)
+        cfg = PolicyConfig.model_validate(job["config"])
+        _fit(Path(job["dataset_dir"]), cfg, None, ranks.device, None, None, ranks)
+
+
+def _fit(
+    dataset_dir: Path,
+    cfg: PolicyConfig,
+    run_dir: Path | None,
+    device: torch.device,
+    on_step: StepCallback | None,
+    on_checkpoint: CheckpointCallback | None,
+    ranks: Ranks | None = None,
+) -> TrainResult | None:
+    """The training loop; with `ranks`, one rank's part of a DDP run (None on ranks but 0)."""
+    writer = ranks is None or ranks.writer
+    if writer:
+        run_dir.mkdir(parents=True, exist_ok=True)
     tc = cfg.train
     if tc.torch_threads:
         torch.set_num_threads(tc.torch_threads)
@@ -176,8 +234,15 @@ def fit_policy(
     ema = copy.deepcopy(model).requires_grad_(False)
     optimizer = new_optimizer(model, tc)
     step, metrics = 0, []
-    if (run_dir / CHECKPOINT / STATE).is_file():
-        state = load_training_state(run_dir, model, ema, optimizer)
+    saved = (
+        read_training_state(run_dir)
+        if writer and (run_dir / CHECKPOINT / STATE).is_file()
+        else None
+    )
+    if ranks is not None:
+        saved = ranks.from_writer(saved)  # the others never read the run folder
+    if saved is not None:
+        state = restore_training_state(saved, model, ema, optimizer)
         if state["dataset_id"] != data.dataset_id:
             raise HumanEgoError(
                 f"{run_dir}: checkpoint of dataset {state['dataset_id']!r}, "
@@ -185,8 +250,17 @@ def fit_policy(
             )
         step, metrics = state["step"], state["metrics"]
         log.info("resuming %s at step %d of %d", run_dir, step, total)
+    if ranks is None:
+        step_loss = _local_loss(model, cfg.loss)
+        share = slice(None)
+    else:
+        step_loss = ranks.step_loss(model, cfg.loss, tc.batch_size, tc.seed)
+        share = ranks.share(tc.batch_size)
 
-    def checkpoint(epoch: int, losses: list[float]) -> Path:
+    def checkpoint(epoch: int, losses: list[float]) -> Path | None:
+        if not writer:
+            losses.clear()
+            return None
         row = {
             "epoch": epoch,
             "step": step,
@@ -215,12 +289,17 @@ def fit_policy(
             on_checkpoint(path, row)
         return path
 
-    started, path = time.monotonic(), run_dir / CHECKPOINT
+    def stop_now() -> bool:
+        late = tc.time_limit_s is not None and time.monotonic() - started > tc.time_limit_s
+        # Every rank stops at rank 0's step: their clocks differ, their collectives must not.
+        return late if ranks is None or tc.time_limit_s is None else ranks.from_writer(late)
+
+    started, path = time.monotonic(), None if run_dir is None else run_dir / CHECKPOINT
     out_of_time = False
     while step < total and not out_of_time:
         epoch, first = divmod(step, per_epoch)
         batches = EpochBatches(
-            data, norm, train_frames, tc.batch_size, cfg.augment, tc.seed, epoch, True
+            data, norm, train_frames, tc.batch_size, cfg.augment, tc.seed, epoch, True, share
         )
         losses: list[float] = []
         for batch in make_loader(batches, tc.num_workers, start=first):
@@ -229,7 +308,7 @@ def fit_policy(
             torch.manual_seed(tc.seed * 1_000_003 + step)
             model.train()
             with _autocast(device):
-                loss, parts = training_loss(model, _to(batch, device), cfg.loss)
+                loss, loss_value, parts = step_loss(_to(batch, device), step)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
@@ -237,16 +316,28 @@ def fit_policy(
             # EMA with the usual warm-up, so early checkpoints are not dominated by the init.
             update_ema(ema, model, min(tc.ema_decay, (1 + step) / (10 + step)))
             step += 1
-            losses.append(float(loss.detach()))
+            losses.append(loss_value)
             if on_step is not None:
                 on_step(step, total, parts)
-            out_of_time = (
-                tc.time_limit_s is not None and time.monotonic() - started > tc.time_limit_s
-            )
+            out_of_time = stop_now()
             epoch_end = step % per_epoch == 0 and (epoch + 1) % tc.eval_every_epochs == 0
             every = tc.checkpoint_every_steps
             if step >= total or out_of_time or epoch_end or (every and step % every == 0):
                 path = checkpoint(epoch, losses)
             if step >= total or out_of_time:
                 break
+    if not writer:
+        return None
     return TrainResult(run_dir=run_dir, checkpoint=path, step=step, metrics=metrics)
+
+
+def _local_loss(model: PolicyModel, cfg: LossConfig) -> StepLoss:
+    """The 1-process step loss: the whole batch here, its noise drawn inside."""
+
+    def step_loss(
+        batch: dict[str, torch.Tensor], step: int
+    ) -> tuple[torch.Tensor, float, dict[str, float]]:
+        loss, parts = training_loss(model, batch, cfg)
+        return loss, float(loss.detach()), parts
+
+    return step_loss
