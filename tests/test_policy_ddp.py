@@ -172,3 +172,23 @@ def test_training_deployment_form_takes_nproc():
 
     nproc = parameter_schema(train.fn).model_dump()["properties"]["nproc"]
     assert (nproc["type"], nproc["default"]) == ("integer", 1)
+
+
+def test_cli_trains_on_two_processes_and_registers_one_run(
+    prefect_harness: None, data_settings, small_dataset: Path
+) -> None:
+    from flows.cli import app
+    from storage.datasets import open_dataset, register_dataset
+    from storage.registry import Registry
+
+    dataset = open_dataset(small_dataset)
+    with Registry.from_settings(data_settings) as registry:
+        register_dataset(registry, dataset)
+    args = ["train", "--dataset", dataset.info.id, "--nproc", "2"]
+    for item in [*TINY, "train.max_steps=4"]:
+        args += ["--set", item]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    [row] = json.loads(CliRunner().invoke(app, ["runs", "--json"]).stdout)
+    assert row["status"] == "completed"
+    assert [m["step"] for m in row["metrics_per_epoch"]] == [2, 4]
