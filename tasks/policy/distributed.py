@@ -119,7 +119,10 @@ class Ranks:
         shard = _ShareLoss(model, cfg, self, batch_size, seed)
         ids = [self.device.index] if self.device.type == "cuda" else None
         # Static graph: an ablation's unused parameters (model.use_image=off) need no search.
-        return nn.parallel.DistributedDataParallel(shard, device_ids=ids, static_graph=True)
+        # The buffers are constants (position embeddings): no broadcast of them every step.
+        return nn.parallel.DistributedDataParallel(
+            shard, device_ids=ids, static_graph=True, forward_sync_buffers=False
+        )
 
 
 class _ShareLoss(nn.Module):
