@@ -10,7 +10,10 @@ benchmarks/bench_preprocess.py does) and prints, per recording and pooled:
 - objects: each object's position error at the sweep, and through the kept frames (latched,
   pushed), median; an identity swap is an estimate nearer another object's true position;
 - the active anchor against the script's sub-task (the pushed object until its push ends, then
-  the held one), over kept frames.
+  the held one), over kept frames;
+- a hinged part's (Adjust Table's handle): the share of the script's grasp frames kept (the
+  whole turn should be manipulation), and its axis as latching estimates it
+  (`tasks.latching.fit_circle` on the pinch path while closed) against the scene's joint axis.
 Run: `.venv/bin/python -m benchmarks.bench_task_accuracy --task downstack_cups --recordings 20`.
 """
 
@@ -40,6 +43,7 @@ def score(upload: Path, task: str) -> dict[str, object]:
     """Run the stages on one upload and score them against its ground truth."""
     from schemas.task_specs import get_task_spec
     from tasks import pipeline
+    from tasks.latching import fit_circle
     from tasks.pipeline import PreprocessParams
     from tasks.retarget import gripper_pose_from_keypoints
 
@@ -76,6 +80,7 @@ def score(upload: Path, task: str) -> dict[str, object]:
     retarget = pipeline.load_retarget(r)
     lm_true = gt["right_landmarks_world"].reshape(len(manip), 21, 3)
     pushes = {name: (a, b) for name, a, b in scene.get("push_ns", [])}
+    pinch: list[np.ndarray] = []  # the right gripper's closed positions, world
     for rows in pipeline.load_rows(rows_key):
         frames = np.arange(rows.first_frame, rows.last_frame + 1)
         kept[frames] = True
@@ -94,7 +99,26 @@ def score(upload: Path, task: str) -> dict[str, object]:
         ee_err += np.linalg.norm(
             retarget.T_world_ee[frames, 1][valid, :3, 3] - ref[:, :3, 3], axis=-1
         ).tolist()
+        pinch.append(retarget.T_world_ee[frames[rows.grasp_closed[:, 1]], 1, :3, 3])
+    hinges = {
+        j["object"]: np.asarray(j["axis_world"])
+        for j in scene["layout"].get("joints", [])
+        if j["kind"] == "hinge"
+        and j.get("object") in [spec.objects[i].name for i in spec.hinged_indices]
+    }
+    axis_err = {}
+    for name, axis in hinges.items():
+        circle = fit_circle(np.concatenate(pinch)) if pinch else None
+        axis_err[name] = (
+            float(np.rad2deg(np.arccos(min(abs(circle.normal @ axis), 1.0))))
+            if circle is not None else float("nan")
+        )  # fmt: skip
+    grasp = scene.get("grasp_ns")
+    t_all = pipeline.load_decoded(d).arrays.timestamps_ns
+    grasped = (t_all >= grasp[0]) & (t_all <= grasp[1]) if grasp else np.zeros(len(t_all), bool)
     return {
+        "axis_err_deg": axis_err,
+        "grasp_kept": float(kept[grasped].mean()) if grasped.any() else float("nan"),
         "manip_recall": float(kept[manip].mean()),
         "kept_precision": float(manip[kept].mean()) if kept.any() else 0.0,
         "retarget_median_m": float(np.median(ee_err)) if ee_err else float("nan"),
@@ -136,6 +160,8 @@ def main(argv: list[str] | None = None) -> None:
             f" {result['kept_precision']:.3f} | retarget {retarget_mm:.1f} mm"
             f" | sweep mm {sweep} | tracked median mm {track} | swap {result['swapped']}"
             f" | anchor {result['anchor_agreement']:.3f}"
+            + "".join(f" | {n} axis {v:.2f} deg" for n, v in result["axis_err_deg"].items())
+            + f" | grasp kept {result['grasp_kept']:.3f}"
         )
     if not results:
         return
@@ -155,6 +181,11 @@ def main(argv: list[str] | None = None) -> None:
     precision = np.mean([r["kept_precision"] for r in results])
     print(f"manipulation recall {recall:.3f}, kept precision {precision:.3f}")
     print(f"retarget median {1000 * np.median([r['retarget_median_m'] for r in results]):.1f} mm")
+    kept = [r["grasp_kept"] for r in results]
+    print(f"grasp frames kept: {np.nanmean(kept):.3f} mean, {np.nanmin(kept):.3f} worst")
+    for n in results[0]["axis_err_deg"]:
+        err = [r["axis_err_deg"][n] for r in results]
+        print(f"{n} axis error: median {np.median(err):.2f} deg, worst {max(err):.2f} deg")
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ the folders `declare_task_folders` names (storage/settings.py names the data dir
     name = "cup"
     prompt = "red cup"
     appearance = { hsv_low = [0, 120, 80], hsv_high = [8, 255, 255] }
+    joint = "hinge"           # optional: a part that turns about an axis (tasks/latching.py)
 """
 
 from __future__ import annotations
@@ -59,6 +60,18 @@ class ObjectSpec(BaseModel):
     prompt: str  # text prompt for a neural detector (Grounding DINO)
     appearance: AppearanceHint
     elongated: bool = False  # its long axis is a meaningful orientation (checked in accuracy tests)
+    # An articulated part's kind of joint (DESIGN.md 4.3): once latched it follows the hand
+    # within the joint's constraint (tasks/latching.py). Only the kind: its axis, radius and
+    # range are the scene's, which the policy does not know; latching estimates the axis.
+    joint: Literal["hinge"] | None = None
+
+    @model_serializer(mode="wrap")
+    def _unjointed_as_before(self, handler: SerializerFunctionWrapHandler) -> dict:
+        """A part without a joint serialises as before the field existed (artefact keys)."""
+        data = handler(self)
+        if self.joint is None:
+            data.pop("joint", None)
+        return data
 
 
 class TaskSpec(BaseModel):
@@ -103,6 +116,11 @@ class TaskSpec(BaseModel):
     def pushed_indices(self) -> list[int]:
         """`pushed_objects` as indices into `objects` (what latching takes)."""
         return [self.object_index(name) for name in self.pushed_objects]
+
+    @property
+    def hinged_indices(self) -> list[int]:
+        """Indices into `objects` of the parts on a hinge (what latching takes)."""
+        return [i for i, o in enumerate(self.objects) if o.joint == "hinge"]
 
     @model_serializer(mode="wrap")
     def _single_step_as_before(self, handler: SerializerFunctionWrapHandler) -> dict:
@@ -192,8 +210,9 @@ DOWNSTACK_CUPS = TaskSpec(
     max_episode_s=45.0,
 )
 
-# Appendix D.2, Adjust Table: one red crank handle on a lift table (issue 32); its crank's
-# angle, an articulated joint, is the success check's, not an entity's.
+# Appendix D.2, Adjust Table: one red crank handle on a lift table (issue 32); the handle is a
+# part on a hinge (latching turns it with the hand about the axis it estimates), the crank's
+# angle is the success check's, not an entity's.
 ADJUST_TABLE = TaskSpec(
     name="adjust_table",
     description=(
@@ -207,6 +226,7 @@ ADJUST_TABLE = TaskSpec(
             appearance=AppearanceHint(
                 hsv_low=(0, 150, 80), hsv_high=(7, 255, 255), min_area_frac=0.0003
             ),
+            joint="hinge",
         )
     ],
     anchor="crank_handle",

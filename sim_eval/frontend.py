@@ -209,7 +209,10 @@ class RobotFrontend:
             self.objects.append(lifted)
         T_ref_objects = np.stack([o.T_cam_obj for o in self.objects])
         up = self.T_world_cam[2, :3]  # world z in the camera frame (REF)
-        self.latch = Latch(T_ref_objects, self.params.latch, self.task_spec.pushed_indices, up)
+        spec = self.task_spec
+        self.latch = Latch(
+            T_ref_objects, self.params.latch, spec.pushed_indices, up, spec.hinged_indices
+        )
         self.active_anchor = ActiveAnchor(self.task_spec, self.params.anchor)
         self.T_ref_objects = T_ref_objects
         movable = np.logical_or.reduce([o.mask for o in self.objects]) | arm_mask

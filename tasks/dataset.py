@@ -118,6 +118,7 @@ def latch_recording(
         T_world_objects,
         params.latch,
         task_spec.pushed_indices,
+        hinged=task_spec.hinged_indices,
     )
     poses = np.broadcast_to(T_world_objects, (n, *T_world_objects.shape)).copy()
     poses[first_frame:] = latched.T_ref_objects
