@@ -31,9 +31,9 @@ os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 SAMPLE_VRS = Path("../shared/testdata/aria/gen1/aria_everyday_activities_test_data/recording.vrs")
 
 
-def real_frame_decode_s(vrs: Path = SAMPLE_VRS, passes: int = 5) -> float:
-    """Median seconds to read and decode one RGB frame of a real Aria VRS (stream 214-1, the
-    reader `tasks/recordings/aria.py` uses), over `passes` passes of its frames."""
+def real_frame_decode_cpu_s(vrs: Path = SAMPLE_VRS, passes: int = 5) -> float:
+    """Median CPU seconds to read and decode one RGB frame of a real Aria VRS (stream 214-1,
+    the reader `tasks/recordings/aria.py` uses), over `passes` passes of its frames."""
     from projectaria_tools.core import data_provider
     from projectaria_tools.core.stream_id import StreamId
 
@@ -44,17 +44,19 @@ def real_frame_decode_s(vrs: Path = SAMPLE_VRS, passes: int = 5) -> float:
     count = provider.get_num_data(stream)
     per_frame = []
     for _ in range(passes):
-        start = time.perf_counter()
+        start = time.process_time()
         for index in range(count):
             provider.get_image_data_by_index(stream, index)[0].to_numpy_array()
-        per_frame.append((time.perf_counter() - start) / count)
+        per_frame.append((time.process_time() - start) / count)
     return statistics.median(per_frame)
 
 
 def _timed(fn, *args):
-    start = time.perf_counter()
+    """(result, wall seconds, CPU seconds of this process): a busy machine inflates wall time
+    far more than CPU time, so the per-frame columns compare CPU with CPU."""
+    start, cpu = time.perf_counter(), time.process_time()
     result = fn(*args)
-    return result, time.perf_counter() - start
+    return result, time.perf_counter() - start, time.process_time() - cpu
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -89,23 +91,30 @@ def main(argv: list[str] | None = None) -> None:
         f" {recording.metadata.width}x{recording.metadata.height} ({recording.metadata.kind})"
     )
 
-    _, bare_s = _timed(lambda: sum(1 for _ in recording.iter_frames()))
+    _, bare_s, bare_cpu = _timed(lambda: sum(1 for _ in recording.iter_frames()))
     print(f"{'bare frame decode':<28}{bare_s:8.2f} s {bare_s / minutes:8.1f} s/min   1.00x")
 
     os.environ["HUMANEGO_DATA_DIR"] = str(work / "direct")
     params = PreprocessParams()
     spec = get_task_spec("serve_bread")
     rid = hashlib.sha256(str(path).encode()).hexdigest()
-    d, t_decode = _timed(pipeline.decode_task.fn, rid, str(path), params.decode)
-    p, t_phases = _timed(pipeline.phases_task.fn, d, params.phases)
-    r, t_retarget = _timed(pipeline.retarget_task.fn, d, params.retarget)
+    wall, cpu = {}, {}
+
+    def stage(name: str, fn, *args):
+        result, wall[name], cpu[name] = _timed(fn, *args)
+        return result
+
+    d = stage("decode (undistort, JPEG)", pipeline.decode_task.fn, rid, str(path), params.decode)
+    p = stage("phases", pipeline.phases_task.fn, d, params.phases)
+    r = stage("retarget", pipeline.retarget_task.fn, d, params.retarget)
     object_params = pipeline.ObjectStageParams(task_spec=spec, objects=params.objects)
-    o, t_objects = _timed(pipeline.objects_task.fn, d, p, object_params)
+    o = stage("objects (sweep, triangulate)", pipeline.objects_task.fn, d, p, object_params)
     row_params = pipeline.RowStageParams(task_spec=spec, rows=params.rows)
-    rows, t_rows = _timed(pipeline.rows_task.fn, d, p, r, o, row_params)
-    v, t_visual = _timed(pipeline.visual_task.fn, d, o, rows, params.visual)
+    rows = stage("rows (latch, tokens)", pipeline.rows_task.fn, d, p, r, o, row_params)
+    v = stage("visual (inpaint, render)", pipeline.visual_task.fn, d, o, rows, params.visual)
     stage_keys = {"decode": d, "phases": p, "retarget": r, "objects": o, "rows": rows, "visual": v}
-    _, t_dataset = _timed(
+    stage(
+        "dataset (Parquet, stats)",
         pipeline.dataset_task.fn,
         "serve_bread",
         {rid: v},
@@ -113,41 +122,34 @@ def main(argv: list[str] | None = None) -> None:
         params.model_dump(mode="json"),
         params.dataset,
     )
-    times = {
-        "decode (undistort, JPEG)": t_decode,
-        "phases": t_phases,
-        "retarget": t_retarget,
-        "objects (sweep, triangulate)": t_objects,
-        "rows (latch, tokens)": t_rows,
-        "visual (inpaint, render)": t_visual,
-        "dataset (Parquet, stats)": t_dataset,
-    }
-    real_s = real_frame_decode_s()
+    wall["all stages"], cpu["all stages"] = sum(wall.values()), sum(cpu.values())
+    real_cpu = real_frame_decode_cpu_s()
     frames = recording.metadata.num_frames
     print(
-        f"real Aria frame decode: {real_s * 1e3:.1f} ms a frame (1408x1408 JPEG from VRS,"
-        f" {SAMPLE_VRS.name}); columns: total, per minute, x bare decode, ms a frame, x real decode"
+        f"real Aria frame decode: {real_cpu * 1e3:.1f} ms CPU a frame (1408x1408 JPEG from VRS,"
+        f" {SAMPLE_VRS.name})\ncolumns: wall s, wall s/min, x bare decode (wall);"
+        " CPU ms a frame, x a real frame's decode (CPU)"
     )
-    for name, seconds in {**times, "all stages": sum(times.values())}.items():
-        per_frame = seconds / frames
+    for name, seconds in wall.items():
+        per_frame = cpu[name] / frames
         print(
             f"{name:<28}{seconds:8.2f} s {seconds / minutes:8.1f} s/min {seconds / bare_s:6.2f}x"
-            f" {per_frame * 1e3:7.2f} ms {per_frame / real_s:6.2f}x"
+            f" {per_frame * 1e3:7.2f} ms {per_frame / real_cpu:6.2f}x"
         )
-    total = sum(times.values())
-    beyond = (total - bare_s) / frames
+    beyond = (cpu["all stages"] - bare_cpu) / frames
     print(
-        f"beyond decode: {beyond * 1e3:.2f} ms a frame = {beyond / real_s:.2f}x a real frame's"
-        " decode (target <= 0.5x)"
+        f"beyond decode: {beyond * 1e3:.2f} ms CPU a frame = {beyond / real_cpu:.2f}x a real"
+        " frame's decode (target <= 0.5x)"
     )
+    total = wall["all stages"]
 
     os.environ["HUMANEGO_DATA_DIR"] = str(work / "flow")
     settings = get_settings()
     register_frames_recording(settings, path)
     with use_server():  # a local server, started before the timings
         flow(name="warm-up")(lambda: None)()
-        _, cold_s = _timed(preprocess, "serve_bread", None, None)
-        _, warm_s = _timed(preprocess, "serve_bread", None, None)
+        _, cold_s, _ = _timed(preprocess, "serve_bread", None, None)
+        _, warm_s, _ = _timed(preprocess, "serve_bread", None, None)
     print(
         f"{'flow, cold':<28}{cold_s:8.2f} s {cold_s / minutes:8.1f} s/min {cold_s / bare_s:6.2f}x"
     )
