@@ -5,8 +5,9 @@ Generates N uploads (`sim_eval.synth`, default noise), runs the stages in proces
 benchmarks/bench_preprocess.py does) and prints, per recording and pooled:
 - phases: the share of the script's manipulation frames kept in episodes, and of kept frames
   that are manipulation;
-- retargeting: the right gripper's position against the gripper retargeted from the true
-  landmarks (what the noise and the filters cost), median over kept frames;
+- retargeting: the right gripper's position and rotation against the gripper retargeted from
+  the true landmarks (what the noise and the filters cost), median (and the position's 95th
+  percentile) over kept frames, issue 4's measures;
 - objects: each object's position error at the sweep, and through the kept frames (latched,
   pushed), median; an identity swap is an estimate nearer another object's true position;
 - the active anchor against the script's sub-task (the pushed object until its push ends, then
@@ -41,6 +42,7 @@ def _gt(upload: Path) -> tuple[dict, dict[str, np.ndarray]]:
 
 def score(upload: Path, task: str) -> dict[str, object]:
     """Run the stages on one upload and score them against its ground truth."""
+    from schemas.geometry import rotation_angle
     from schemas.task_specs import get_task_spec
     from tasks import pipeline
     from tasks.latching import fit_circle
@@ -74,9 +76,11 @@ def score(upload: Path, task: str) -> dict[str, object]:
     )
 
     kept = np.zeros(len(manip), bool)
+    moved_m = 0.0  # how far latching moved any object
     track_err = {n: [] for n in names}
     anchor_ok: list[bool] = []
     ee_err: list[float] = []
+    ee_rot_deg: list[float] = []
     retarget = pipeline.load_retarget(r)
     lm_true = gt["right_landmarks_world"].reshape(len(manip), 21, 3)
     pushes = {name: (a, b) for name, a, b in scene.get("push_ns", [])}
@@ -85,6 +89,7 @@ def score(upload: Path, task: str) -> dict[str, object]:
         frames = np.arange(rows.first_frame, rows.last_frame + 1)
         kept[frames] = True
         T_world = rows.T_world_ref @ rows.T_ref_objects  # (n, M, 4, 4)
+        moved_m = max(moved_m, float(np.ptp(T_world[..., :3, 3], axis=0).max()))
         for i, n in enumerate(names):
             track_err[n] += np.linalg.norm(
                 T_world[:, i, :3, 3] - true[n][frames, :3, 3], axis=-1
@@ -96,9 +101,9 @@ def score(upload: Path, task: str) -> dict[str, object]:
         anchor_ok += (rows.anchor_index == script)[manip[frames]].tolist()
         valid = retarget.valid[frames, 1]
         ref = np.stack([gripper_pose_from_keypoints(lm) for lm in lm_true[frames][valid]])
-        ee_err += np.linalg.norm(
-            retarget.T_world_ee[frames, 1][valid, :3, 3] - ref[:, :3, 3], axis=-1
-        ).tolist()
+        est = retarget.T_world_ee[frames, 1][valid]
+        ee_err += np.linalg.norm(est[:, :3, 3] - ref[:, :3, 3], axis=-1).tolist()
+        ee_rot_deg += np.rad2deg(rotation_angle(est[:, :3, :3], ref[:, :3, :3])).tolist()
         pinch.append(retarget.T_world_ee[frames[rows.grasp_closed[:, 1]], 1, :3, 3])
     hinges = {
         j["object"]: np.asarray(j["axis_world"])
@@ -118,10 +123,13 @@ def score(upload: Path, task: str) -> dict[str, object]:
     grasped = (t_all >= grasp[0]) & (t_all <= grasp[1]) if grasp else np.zeros(len(t_all), bool)
     return {
         "axis_err_deg": axis_err,
+        "moved_m": moved_m,
         "grasp_kept": float(kept[grasped].mean()) if grasped.any() else float("nan"),
         "manip_recall": float(kept[manip].mean()),
         "kept_precision": float(manip[kept].mean()) if kept.any() else 0.0,
         "retarget_median_m": float(np.median(ee_err)) if ee_err else float("nan"),
+        "retarget_p95_m": float(np.percentile(ee_err, 95)) if ee_err else float("nan"),
+        "retarget_rot_median_deg": float(np.median(ee_rot_deg)) if ee_rot_deg else float("nan"),
         "sweep_err_m": sweep_err,
         "track_median_m": {
             n: float(np.median(v)) if v else float("nan") for n, v in track_err.items()
@@ -180,7 +188,14 @@ def main(argv: list[str] | None = None) -> None:
     recall = np.mean([r["manip_recall"] for r in results])
     precision = np.mean([r["kept_precision"] for r in results])
     print(f"manipulation recall {recall:.3f}, kept precision {precision:.3f}")
-    print(f"retarget median {1000 * np.median([r['retarget_median_m'] for r in results]):.1f} mm")
+    print(
+        f"retarget median {1000 * np.median([r['retarget_median_m'] for r in results]):.1f} mm,"
+        f" worst recording's 95th percentile {1000 * max(r['retarget_p95_m'] for r in results):.1f}"
+        f" mm, rotation median {np.median([r['retarget_rot_median_deg'] for r in results]):.1f}"
+        " deg"
+    )
+    latched = sum(r["moved_m"] > 0.01 for r in results)
+    print(f"recordings in which latching moved an object: {latched}/{len(results)}")
     kept = [r["grasp_kept"] for r in results]
     print(f"grasp frames kept: {np.nanmean(kept):.3f} mean, {np.nanmin(kept):.3f} worst")
     for n in results[0]["axis_err_deg"]:
