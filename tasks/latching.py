@@ -69,10 +69,10 @@ class LatchParams(BaseModel, frozen=True):
     push_radius_m: float = Field(0.046, gt=0)
     push_height_m: float = Field(0.05, gt=0)
     # The hinge rule (issue 32 item 3, ours). The onset reaches further for a hinged part:
-    # a crank handle's sweep position lay 6-8 cm from it along the viewing ray.
+    # a thin crank handle's sweep position lies centimetres off along the viewing ray.
     hinge_radius_m: float = Field(0.12, gt=0)
-    # The pinch's arc before its circle is trusted: on a 60 degree arc of a 6.5 cm crank the
-    # circle's sagitta (4 mm) stands above the pinch's scatter off its plane (about 3 mm).
+    # The pinch's arc before its circle is trusted (its sagitta 4 scatters above the plane's
+    # too): on a shorter arc the circle's curvature drowns in the hand's scatter.
     hinge_min_arc_deg: float = Field(60.0, gt=0, lt=360)
     hinge_min_radius_m: float = Field(0.02, gt=0)  # a smaller circle is jitter, not a turn
     # The pinch path keeps a point per this much travel: a hand dwelling before it turns
