@@ -193,7 +193,8 @@ def spawned(nproc: int, device_type: str, worker: Callable[[str], None]) -> Iter
             "LOCAL_RANK": str(rank),
             "WORLD_SIZE": str(nproc),
             "LOCAL_WORLD_SIZE": str(nproc),
-            "PYTHONPATH": os.pathsep.join(path for path in sys.path if path),  # ours
+            # The workers import this process's code, wherever it was found.
+            "PYTHONPATH": os.pathsep.join(path for path in sys.path if path),
         }
         workers.append(subprocess.Popen([sys.executable, "-c", code], env=env))
     try:
@@ -204,7 +205,7 @@ def spawned(nproc: int, device_type: str, worker: Callable[[str], None]) -> Iter
     except BaseException as error:
         _stop(workers, grace_s=0.5)
         failed = [p.returncode for p in workers if p.returncode not in (0, -signal.SIGTERM)]
-        if failed:
+        if failed and not isinstance(error, KeyboardInterrupt):  # Ctrl-C stops them all
             raise RuntimeError(f"a training process failed (exit codes {failed})") from error
         raise
     else:
