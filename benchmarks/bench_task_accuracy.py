@@ -21,7 +21,6 @@ Run: `.venv/bin/python -m benchmarks.bench_task_accuracy --task downstack_cups -
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 import tempfile
@@ -46,20 +45,12 @@ def score(upload: Path, task: str) -> dict[str, object]:
     from schemas.task_specs import get_task_spec
     from tasks import pipeline
     from tasks.latching import fit_circle
-    from tasks.pipeline import PreprocessParams
     from tasks.retarget import gripper_pose_from_keypoints
+    from tests.fixtures.synthetic import stage_keys
 
-    spec, params = get_task_spec(task), PreprocessParams()
-    rid = hashlib.sha256(str(upload).encode()).hexdigest()
-    d = pipeline.decode_task.fn(rid, str(upload), params.decode)
-    p = pipeline.phases_task.fn(d, params.phases)
-    r = pipeline.retarget_task.fn(d, params.retarget)
-    o = pipeline.objects_task.fn(
-        d, p, pipeline.ObjectStageParams(task_spec=spec, objects=params.objects)
-    )
-    rows_key = pipeline.rows_task.fn(
-        d, p, r, o, pipeline.RowStageParams(task_spec=spec, rows=params.rows)
-    )
+    spec = get_task_spec(task)
+    keys = stage_keys(upload, spec)
+    d, r, o, rows_key = keys["decode"], keys["retarget"], keys["objects"], keys["rows"]
     scene, gt = _gt(upload)
     names = [obj.name for obj in spec.objects]
     true = {n: gt[f"{n}_T_world"].reshape(-1, 4, 4) for n in names}

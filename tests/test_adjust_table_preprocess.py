@@ -4,8 +4,6 @@ stay continuous through every full turn, and phases keep the whole turn as manip
 
 from __future__ import annotations
 
-import hashlib
-
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -19,6 +17,7 @@ from sim_eval.tasks import adjust_table as at
 from sim_eval.tasks import get_task
 from tasks.latching import fit_circle, latch_objects
 from tasks.tokens import build_tokens
+from tests.fixtures.synthetic import stage_keys
 
 TASK = get_task("adjust_table")
 FPS = 30
@@ -171,17 +170,8 @@ def test_preprocessing_an_adjust_table_recording_keeps_the_turn_and_continuous_t
 
     monkeypatch.setenv("HUMANEGO_DATA_DIR", str(tmp_path / "data"))
     upload = generate_episode("adjust_table", 3, tmp_path / "up", SynthParams())
-    spec, params = ADJUST_TABLE, pipeline.PreprocessParams()
-    rid = hashlib.sha256(str(upload).encode()).hexdigest()
-    d = pipeline.decode_task.fn(rid, str(upload), params.decode)
-    p = pipeline.phases_task.fn(d, params.phases)
-    r = pipeline.retarget_task.fn(d, params.retarget)
-    o = pipeline.objects_task.fn(
-        d, p, pipeline.ObjectStageParams(task_spec=spec, objects=params.objects)
-    )
-    rows_key = pipeline.rows_task.fn(
-        d, p, r, o, pipeline.RowStageParams(task_spec=spec, rows=params.rows)
-    )
+    keys = stage_keys(upload, ADJUST_TABLE)
+    d, p, rows_key = keys["decode"], keys["phases"], keys["rows"]
     gt = read_ground_truth(upload)
     t = pipeline.load_decoded(d).arrays.timestamps_ns
     g0, g1 = gt.scene["grasp_ns"]

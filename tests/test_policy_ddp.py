@@ -19,21 +19,10 @@ from tasks.policy.checkpoint import CHECKPOINT
 from tasks.policy.config import resolve_config
 from tasks.policy.distributed import check_nproc
 from tasks.policy.train import TrainResult, fit_policy
+from tests.fixtures.datasets import TINY_TRAINING
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = [
-    "model.layers=1",
-    "model.width=32",
-    "model.heads=2",
-    "model.encoder_layers=1",
-    "train.batch_size=8",
-    "train.max_steps=6",
-    "train.checkpoint_every_steps=2",
-    "train.val_max_samples=8",
-    "train.euler_steps=4",
-    "train.warmup_steps=2",
-    "train.num_workers=0",  # two ranks already fill the two cores
-]
+TINY = [*TINY_TRAINING, "train.num_workers=0"]  # two ranks already fill the two cores
 LR = 1e-3  # cpu-small's
 
 

@@ -15,20 +15,9 @@ from tasks.policy.config import resolve_config
 from tasks.policy.data import decode_jpeg, load_policy_data
 from tasks.policy.inference import Observation, Policy
 from tasks.policy.train import fit_policy, lr_factor
+from tests.fixtures.datasets import TINY_TRAINING
 
-TINY = [
-    "model.layers=1",
-    "model.width=32",
-    "model.heads=2",
-    "model.encoder_layers=1",
-    "train.batch_size=8",
-    "train.max_steps=6",
-    "train.checkpoint_every_steps=2",
-    "train.val_max_samples=8",
-    "train.euler_steps=4",
-    "train.warmup_steps=2",
-    "train.num_workers=1",
-]
+TINY = [*TINY_TRAINING, "train.num_workers=1"]
 
 
 class TrainingKilledError(Exception):
