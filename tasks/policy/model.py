@@ -229,7 +229,7 @@ class PolicyModel(nn.Module):
             .reshape(B * rows * cols, P * P * 3)
             .float()
         )
-        weight = self.patch.weight  # (D, 3, P, P), laid out as the patches: (D, P, P, 3)
+        weight = self.patch.weight  # (D, 3, P, P), permuted to the patches' (P, P, 3) order
         folded = (weight * scale).permute(0, 2, 3, 1).reshape(D, P * P * 3)
         bias = self.patch.bias + shift * weight.sum((1, 2, 3))
         return torch.addmm(bias, patches, folded.t()).view(B, rows * cols, D)
