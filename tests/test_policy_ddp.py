@@ -19,15 +19,11 @@ from tasks.policy.checkpoint import CHECKPOINT
 from tasks.policy.config import resolve_config
 from tasks.policy.distributed import check_nproc
 from tasks.policy.train import TrainResult, fit_policy
-from tests.fixtures.datasets import TINY_TRAINING
+from tests.fixtures.datasets import TINY_TRAINING, TrainingKilledError, kill_at
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = [*TINY_TRAINING, "train.num_workers=0"]  # two ranks already fill the two cores
 LR = 1e-3  # cpu-small's
-
-
-class TrainingKilledError(Exception):
-    pass
 
 
 def _train(dataset: Path, run_dir: Path, **kwargs) -> tuple[TrainResult, list[dict]]:
@@ -111,12 +107,8 @@ def test_two_process_training_resumes_exactly(small_dataset, tmp_path, under_tor
     run_dir = tmp_path / "resumed"
     cfg = resolve_config("cpu-small", TINY)
 
-    def stop_at_5(step, total, losses):
-        if step == 5:
-            raise TrainingKilledError
-
     with pytest.raises(TrainingKilledError):
-        fit_policy(small_dataset, cfg, run_dir, on_step=stop_at_5, nproc=2)
+        fit_policy(small_dataset, cfg, run_dir, on_step=kill_at(5), nproc=2)
     assert json.loads((run_dir / CHECKPOINT / "state.json").read_text())["step"] == 4
     resumed = fit_policy(small_dataset, cfg, run_dir, nproc=2)
     assert resumed.step == 6 and resumed.metrics == uninterrupted.metrics

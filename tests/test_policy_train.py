@@ -15,13 +15,9 @@ from tasks.policy.config import resolve_config
 from tasks.policy.data import decode_jpeg, load_policy_data
 from tasks.policy.inference import Observation, Policy
 from tasks.policy.train import fit_policy, lr_factor
-from tests.fixtures.datasets import TINY_TRAINING
+from tests.fixtures.datasets import TINY_TRAINING, TrainingKilledError, kill_at
 
 TINY = [*TINY_TRAINING, "train.num_workers=1"]
-
-
-class TrainingKilledError(Exception):
-    pass
 
 
 @pytest.fixture(scope="module")
@@ -62,12 +58,8 @@ def test_resumed_run_matches_an_uninterrupted_one(small_dataset, tmp_path, unint
     run_dir = tmp_path / "resumed"
     cfg = resolve_config("cpu-small", TINY)
 
-    def stop_at_5(step, total, losses):
-        if step == 5:
-            raise TrainingKilledError
-
     with pytest.raises(TrainingKilledError):
-        fit_policy(small_dataset, cfg, run_dir, on_step=stop_at_5)
+        fit_policy(small_dataset, cfg, run_dir, on_step=kill_at(5))
     assert json.loads((run_dir / CHECKPOINT / "state.json").read_text())["step"] == 4
     resumed = fit_policy(small_dataset, cfg, run_dir)
     assert resumed.step == 6 and resumed.metrics == uninterrupted.metrics
