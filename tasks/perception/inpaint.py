@@ -141,10 +141,12 @@ def plane_homography(source: CameraView, target: CameraView, plane: Plane) -> np
     return target.K @ (R + np.outer(t, n_source) / d_source) @ np.linalg.inv(source.K)
 
 
-def _view_distance(a: CameraView, b: CameraView) -> float:
-    """Metres between camera centres plus radians between orientations."""
-    T_a, T_b = a.T_world_cam, b.T_world_cam
-    return float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]) + rotation_angle(T_a[:3, :3], T_b[:3, :3]))
+def _view_distance(T_world_cams: np.ndarray, view: CameraView) -> np.ndarray:
+    """Metres between camera centres plus radians between orientations, from each of the
+    (..., 4, 4) camera poses to `view`'s."""
+    T = view.T_world_cam
+    centres = np.linalg.norm(T_world_cams[..., :3, 3] - T[:3, 3], axis=-1)
+    return centres + rotation_angle(T_world_cams[..., :3, :3], T[:3, :3])
 
 
 def _shrink(valid: np.ndarray) -> np.ndarray:
@@ -189,8 +191,7 @@ class PlateInpainter:
         fallback: Inpainter | None = None,
     ) -> None:
         self.plates = [BackgroundPlate(p.image, _shrink(p.valid), p.view) for p in plates]
-        poses = np.array([p.view.T_world_cam for p in self.plates]).reshape(-1, 4, 4)
-        self._plate_centres, self._plate_rotations = poses[:, :3, 3], poses[:, :3, :3]
+        self._plate_poses = np.array([p.view.T_world_cam for p in self.plates]).reshape(-1, 4, 4)
         self.plane = plane
         self.max_plates = params.max_plates
         self.near_m = params.plate_near_m
@@ -201,12 +202,9 @@ class PlateInpainter:
             log.warning("no background plates: pixels the memory lacks fall back to OpenCV")
 
     def _sources(self, view: CameraView) -> list[BackgroundPlate]:
-        """The memory, then the `max_plates` plates nearest the view (`_view_distance`, all
-        plates at once: one call per plate per frame was a fifth of the visual stage)."""
-        T = view.T_world_cam
-        distance = np.linalg.norm(self._plate_centres - T[:3, 3], axis=1) + rotation_angle(
-            self._plate_rotations, T[:3, :3]
-        )
+        """The memory, then the `max_plates` plates nearest the view (all plates in one call:
+        one call per plate per frame was a fifth of the visual stage)."""
+        distance = _view_distance(self._plate_poses, view)
         nearest = np.argsort(distance, kind="stable")[: self.max_plates]
         return ([self.memory] if self.memory else []) + [self.plates[i] for i in nearest]
 
@@ -238,7 +236,7 @@ class PlateInpainter:
         no pixel is resampled more than twice however long it stays hidden."""
         seen = _shrink(~mask)
         memory = self.memory
-        if memory is None or _view_distance(memory.view, view) > self.memory_reset:
+        if memory is None or _view_distance(memory.view.T_world_cam, view) > self.memory_reset:
             self.memory = BackgroundPlate(image.copy(), seen, view)
             return
         H = plane_homography(view, memory.view, self.plane)
