@@ -295,7 +295,7 @@ class Latch:
             elif self._held[h] != NO_HOLDER:
                 self.T_ref_objects[self._held[h]] = T_ref_ee[h] @ self._T_ee_obj[h]
             if self.pushed and valid[h] and self._held[h] == NO_HOLDER:
-                self._push(h, T_ref_ee[h, :3, 3])
+                self._push(h, p_ee)
             elif self.pushed:
                 self._last_ee[h], self._pushing[h] = None, set()
         self._was_closed = closing
