@@ -21,6 +21,7 @@ from scipy.spatial.transform import Rotation, Slerp
 from schemas.geometry import gram_schmidt, invert_T, make_T, transform_points
 from sim_eval.articulation import coupled_positions, hinge_angle, joint_pose
 from sim_eval.human import (
+    Body,
     hand_landmarks_local,
     landmarks_world,
     opening_for_tip_distance,
@@ -297,8 +298,9 @@ class Demonstration:
             [landmarks_world(T, o, self.mirror_hand) for T, o in zip(T_pinch, opening, strict=True)]
         )
         T_head = self.T_world_rgb(t_s)
-        shoulder = shoulder_position(T_head)
-        elbow = np.stack([_elbow(s, w) for s, w in zip(shoulder, lm[:, 5], strict=True)])
+        body = self.layout.body
+        shoulder = shoulder_position(T_head, body)
+        elbow = np.stack([_elbow(s, w, body) for s, w in zip(shoulder, lm[:, 5], strict=True)])
         return lm, elbow, shoulder
 
     def grasped(self, t_s: np.ndarray) -> np.ndarray:
@@ -350,9 +352,6 @@ class Demonstration:
         return poses
 
 
-SHOULDER_IN_BODY = np.array([0.19, -0.06, -0.22])  # right shoulder from the eye: right, fwd, up
-
-
 def body_frame(T_world_rgb: np.ndarray) -> np.ndarray:
     """(N, 4, 4) the torso at the eye: x right, y forward, z up; follows the head's yaw only."""
     forward = T_world_rgb[:, :3, 2].copy()
@@ -363,16 +362,19 @@ def body_frame(T_world_rgb: np.ndarray) -> np.ndarray:
     return make_T(np.stack([right, forward, up], axis=-1), T_world_rgb[:, :3, 3])
 
 
-def shoulder_position(T_world_rgb: np.ndarray) -> np.ndarray:
+def shoulder_position(T_world_rgb: np.ndarray, body: Body = Body()) -> np.ndarray:
     """(N, 3) right shoulder (the torso does not pitch with the head)."""
-    return transform_points(body_frame(T_world_rgb), SHOULDER_IN_BODY)
+    return transform_points(body_frame(T_world_rgb), np.array(body.shoulder_in_body_m))
 
 
-def _elbow(shoulder: np.ndarray, wrist: np.ndarray) -> np.ndarray:
-    """Elbow of a 0.29 m upper arm and 0.26 m forearm, bending down and outwards."""
+def _elbow(shoulder: np.ndarray, wrist: np.ndarray, body: Body = Body()) -> np.ndarray:
+    """Elbow of the body's upper arm and forearm, bending down and outwards. A wrist out of
+    reach (a person leaning over the table) keeps the upper arm's length and stretches the
+    forearm, which is drawn from this elbow to the wrist."""
     from sim_eval.human import _two_link_ik
 
-    joint, _ = _two_link_ik(shoulder, wrist, (0.29, 0.26), hint=np.array([0.5, -0.4, -0.8]))
+    lengths = (body.upper_arm_m, body.forearm_m)
+    joint, _ = _two_link_ik(shoulder, wrist, lengths, hint=np.array([0.5, -0.4, -0.8]))
     return joint
 
 

@@ -2,12 +2,13 @@
 
 Layout:
     frames.parquet   one row per RGB frame (columns below), world = the true world frame
-    scene.json       the SceneLayout (with its articulated joints, if any), the episode's script
-                     facts and the render settings
+    scene.json       the SceneLayout (with its articulated joints and its appearance preset's
+                     draw, if any), the episode's script facts and the render settings
 
 `render_ground_truth` re-renders chosen frames in the stored (rotated fisheye) image format: a
 segmentation image (ids in `scene.json` "segment_ids") and RGB with the human hidden. It is
-deterministic from the ground truth alone.
+deterministic from the ground truth alone. The appearance's table, clutter, lights and body
+are in these renders; its sensor effects (exposure, blur, vignetting, noise) are not.
 
 Note the MPS files carry noise and a small drift (sim_eval/noise.py), so MPS world and true
 world differ by up to `noise.drift_m`; the written trajectory is T_mpsworld_device.
@@ -95,6 +96,12 @@ class GroundTruth:
     @property
     def layout(self) -> SceneLayout:
         return SceneLayout.model_validate(self.scene["layout"])
+
+    @property
+    def appearance_preset(self) -> str:
+        """The appearance preset (sim_eval/appearance.py); a nominal layout records none."""
+        look = self.layout.appearance
+        return "nominal" if look is None else look.preset
 
     @property
     def segment_ids(self) -> dict[str, int]:

@@ -51,7 +51,7 @@ class HeadCameraRenderer:
     ) -> None:
         spec = build_scene_spec(layout, task.add_objects, offscreen_size=max(render_size, 64))
         for side, group in HAND_GEOM_GROUPS.items():
-            add_hand_bodies(spec, side, group=group)
+            add_hand_bodies(spec, side, group=group, body=layout.body)
         head = spec.worldbody.add_body(name="head", mocap=True)
         head.add_camera(name="rgb", fovy=fovy_deg)
         self.model = spec.compile()

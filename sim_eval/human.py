@@ -10,9 +10,11 @@ proximal/intermediate/distal joints of index..pinky, 20 palm centre.
 from __future__ import annotations
 
 from functools import cache
+from typing import Literal
 
 import mujoco
 import numpy as np
+from pydantic import BaseModel
 
 from schemas.constants import INDEX_TIP, NUM_HAND_LANDMARKS, PALM_CENTER, THUMB_TIP, WRIST
 from schemas.geometry import gram_schmidt, make_T, transform_points
@@ -78,6 +80,33 @@ FOREARM_RADIUS = (0.026, 0.036)  # the forearm tapers: wrist half, elbow half
 UPPER_ARM_RADIUS = 0.045
 ARM_SEGMENTS = 3  # forearm (two tapering capsules) and upper arm
 SKIN_RGBA = (0.87, 0.66, 0.55, 1.0)
+RGB = tuple[float, float, float]
+
+
+class Sleeve(BaseModel):
+    """A sleeve over the arm from the shoulder: short (the upper arm), three-quarter (to the
+    forearm's middle) or long (to the wrist)."""
+
+    rgb: RGB
+    length: Literal["short", "three_quarter", "long"]
+
+    @property
+    def segments(self) -> int:
+        """How many of the arm's capsules (upper arm, forearm halves) it covers."""
+        return {"short": 1, "three_quarter": 2, "long": 3}[self.length]
+
+
+class Body(BaseModel):
+    """The demonstrator's arm and colours. The defaults are the generator's fixed body, the
+    one the arm prior of the visual stage (tasks/visual.py ArmPrior) was written for; the
+    appearance presets (sim_eval/appearance.py) draw others."""
+
+    upper_arm_m: float = 0.29
+    forearm_m: float = 0.26
+    # The right shoulder from the eye, in the torso frame (right, forward, up).
+    shoulder_in_body_m: tuple[float, float, float] = (0.19, -0.06, -0.22)
+    skin_rgb: RGB = SKIN_RGBA[:3]
+    sleeve: Sleeve | None = None  # bare arms
 
 
 def _rot_x(a: float) -> np.ndarray:
@@ -182,19 +211,24 @@ def landmarks_world(T_world_pinch: np.ndarray, opening: float, mirror: bool = Fa
 # --- Rendering ---------------------------------------------------------------------------------
 
 
-def add_hand_bodies(spec: mujoco.MjSpec, side: str, group: int = 2) -> None:
-    """Mocap capsules for one hand's bones, palm, forearm and upper arm (posed per frame).
+def add_hand_bodies(spec: mujoco.MjSpec, side: str, group: int = 2, body: Body = Body()) -> None:
+    """Mocap capsules for one hand's bones, palm, forearm and upper arm (posed per frame), in
+    the body's skin and sleeve colours.
 
-    Geoms are named `hand_<side>_*`, live in geom group `group` (so renders can hide them) and
-    have no collisions: the human is kinematic.
+    Geoms are named `hand_<side>_*` (the sleeve too: it is part of the arm's mask), live in
+    geom group `group` (so renders can hide them) and have no collisions: the human is
+    kinematic.
     """
-    for k in range(len(SKELETON_BONES) + ARM_SEGMENTS):
-        body = spec.worldbody.add_body(name=f"hand_{side}_bone_{k}", mocap=True)
-        body.add_geom(
+    skin = [*body.skin_rgb, 1.0]
+    count = len(SKELETON_BONES) + ARM_SEGMENTS
+    sleeved = range(count - (body.sleeve.segments if body.sleeve else 0), count)
+    for k in range(count):
+        mocap = spec.worldbody.add_body(name=f"hand_{side}_bone_{k}", mocap=True)
+        mocap.add_geom(
             name=f"hand_{side}_geom_{k}",
             type=mujoco.mjtGeom.mjGEOM_CAPSULE,
             size=[0.01, 0.01, 0],
-            rgba=list(SKIN_RGBA),
+            rgba=[*body.sleeve.rgb, 1.0] if body.sleeve and k in sleeved else skin,
             group=group,
             contype=0,
             conaffinity=0,
@@ -204,7 +238,7 @@ def add_hand_bodies(spec: mujoco.MjSpec, side: str, group: int = 2) -> None:
         name=f"hand_{side}_geom_palm",
         type=mujoco.mjtGeom.mjGEOM_ELLIPSOID,
         size=[0.04, 0.045, 0.014],
-        rgba=list(SKIN_RGBA),
+        rgba=skin,
         group=group,
         contype=0,
         conaffinity=0,

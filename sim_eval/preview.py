@@ -12,7 +12,7 @@ import numpy as np
 
 from schemas.constants import HANDS
 from schemas.geometry import matrix_to_quat_xyzw
-from sim_eval.ground_truth import GROUND_TRUTH_DIR, read_ground_truth
+from sim_eval.ground_truth import GROUND_TRUTH_DIR, GroundTruth, read_ground_truth
 from tasks.recordings import open_recording
 
 # Aria landmark chains for drawing (wrist -> finger joints -> tip), Aria order.
@@ -28,6 +28,12 @@ _CHAINS = [
 def upright(image: np.ndarray) -> np.ndarray:
     """Aria stores frames rotated 90 degrees counter-clockwise; this is how a person saw them."""
     return cv2.rotate(image, cv2.ROTATE_90_CLOCKWISE)
+
+
+def appearance_label(gt: GroundTruth) -> str:
+    """What a synthetic recording's appearance preset drew, in one line."""
+    look = gt.layout.appearance
+    return "appearance: nominal" if look is None else f"appearance: {look.describe()}"
 
 
 def _contact_sheet(tiles: list[np.ndarray], cols: int) -> np.ndarray:
@@ -83,6 +89,9 @@ def write_preview(
             tile = np.ascontiguousarray(upright(frame.image))
             label = f"#{k}  {(stamps[k] - stamps[0]) * 1e-9:.2f} s"
             cv2.putText(tile, label, (8, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 0), 2)
+            if gt is not None and not sheet_tiles:  # the first tile names the appearance
+                cv2.putText(tile, appearance_label(gt), (8, 48), cv2.FONT_HERSHEY_SIMPLEX,
+                            0.4, (255, 255, 0), 1)  # fmt: skip
             sheet_tiles.append(tile)
         for hand_index, side in enumerate(HANDS):
             if hands.valid[k, hand_index]:

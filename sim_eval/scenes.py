@@ -4,7 +4,9 @@ A task (`sim_eval/task.py`) samples a `SceneLayout`, one trial's randomisation (
 D.2); `build_scene_spec` turns a layout into an `mujoco.MjSpec` (floor, walls, textured table,
 distractors, lights) with the task's objects added by the task itself; the human renderer and
 the robot evaluation attach their own bodies to it. Section 4.3's conditions (`CONDITIONS`)
-vary the scene one factor at a time.
+vary the scene one factor at a time. A synthetic demonstration's layout may carry an
+`Appearance` (sim_eval/appearance.py): its table material, clutter and lights replace the
+condition's table and light.
 
 World frame (DESIGN.md 4.2, z up): the table's front edge (the demonstrator's side) runs along
 y = 0, the table extends towards +y, x points to the demonstrator's right. Object poses are
@@ -22,7 +24,9 @@ from pydantic import BaseModel, Field, SerializerFunctionWrapHandler, model_seri
 
 from schemas.errors import HumanEgoError
 from schemas.geometry import make_T, matrix_to_quat_xyzw
+from sim_eval.appearance import Appearance, TableLook, hsv_to_rgb, light_tint
 from sim_eval.articulation import ArticulatedJoint, couple
+from sim_eval.human import Body
 
 TABLE_SIZE_XY = (1.4, 0.9)  # metres
 TABLE_THICKNESS = 0.04
@@ -93,6 +97,7 @@ class SceneLayout(BaseModel):
     condition: SceneCondition = SceneCondition()
     texture_seed: int = 0
     joints: list[ArticulatedJoint] = []  # articulated parts (sim_eval/articulation.py)
+    appearance: Appearance | None = None  # a synthetic preset's draw; None: nominal
 
     def object(self, name: str) -> ObjectLayout:
         return next(o for o in self.objects if o.name == name)
@@ -105,12 +110,20 @@ class SceneLayout(BaseModel):
         """The objects a joint moves (they have no free joint)."""
         return {j.object for j in self.joints if j.object is not None}
 
+    @property
+    def body(self) -> Body:
+        """The demonstrator's body: the appearance's, else the generator's fixed one."""
+        return Body() if self.appearance is None else self.appearance.body
+
     @model_serializer(mode="wrap")
     def _without_joints_as_before(self, handler: SerializerFunctionWrapHandler) -> dict:
-        """A scene without articulated parts serialises as before (scene.json, records)."""
+        """A scene without articulated parts or an appearance serialises as before (scene.json,
+        records)."""
         data = handler(self)
         if not self.joints:
             data.pop("joints", None)
+        if self.appearance is None:
+            data.pop("appearance", None)
         return data
 
 
@@ -160,6 +173,54 @@ def _table_texture(name: str, seed: int, size: int = 512) -> bytes:
     return (np.clip(img, 0, 1) * 255).astype(np.uint8).tobytes()
 
 
+@cache
+def _material_texture(look: TableLook, size: int = 512) -> bytes:
+    """A table of one material around its base colour (`look.hsv`), at the nominal table's
+    scale (a texel is about 1.3 mm): wood has growth rings and grain along the table's x,
+    stone isotropic mottling and grains, cloth a weave of 8 mm threads, laminate next to no
+    texture at all (nothing for a point tracker to hold on to)."""
+    import cv2
+
+    rng = np.random.default_rng(look.seed)
+    yy, xx = (a.astype(np.float32) / size for a in np.mgrid[0:size, 0:size])
+    hue_jitter = np.zeros((size, size), np.float32)
+    if look.material == "wood":
+        warp = value_noise(rng, size, (3, 6))
+        rings = 0.5 + 0.5 * np.sin(2 * np.pi * (yy * rng.uniform(10, 18) + 2.5 * warp))
+        grain = cv2.resize(rng.random((160, 5)).astype(np.float32), (size, size))
+        shade = 0.55 * rings**2 + 0.45 * grain
+        value, saturation = 0.7 + 0.5 * shade, 1.0 + 0.15 * (shade - 0.5)
+        hue_jitter = 2.0 * (shade - 0.5)
+    elif look.material == "stone":
+        mottle = value_noise(rng, size, (4, 16, 64))
+        specks = rng.random((size, size)).astype(np.float32)
+        value = 0.8 + 0.35 * mottle + 0.2 * (specks > 0.985) - 0.2 * (specks < 0.015)
+        saturation = np.ones_like(value)
+        hue_jitter = 3.0 * (value_noise(rng, size, (6,)) - 0.5)
+    elif look.material == "cloth":
+        period = 6.0  # texels: 8 mm threads
+        phase = 2 * np.pi * size / period
+        warp_threads = 0.5 + 0.5 * np.cos(phase * xx)
+        weft_threads = 0.5 + 0.5 * np.cos(phase * yy)
+        over = ((np.floor(xx * size / period) + np.floor(yy * size / period)) % 2).astype(bool)
+        weave = np.where(over, warp_threads, weft_threads)
+        value = 0.8 + 0.3 * weave + 0.15 * (value_noise(rng, size, (5,)) - 0.5)
+        saturation = np.ones_like(value)
+    else:  # laminate
+        value = 0.97 + 0.06 * value_noise(rng, size, (8, 32))
+        saturation = np.ones_like(value)
+    h, s, v = look.hsv
+    hsv = np.stack(
+        [
+            np.clip(np.round(h + hue_jitter), 0, 179),
+            np.clip(np.round(s * saturation), 0, 255),
+            np.clip(np.round(v * value), 0, 255),
+        ],
+        axis=-1,
+    ).astype(np.uint8)
+    return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB).tobytes()
+
+
 def add_texture(spec: mujoco.MjSpec, name: str, data: bytes, size: int, repeat: float) -> str:
     spec.add_texture(
         name=name, type=mujoco.mjtTexture.mjTEXTURE_2D, width=size, height=size, nchannel=3
@@ -203,8 +264,12 @@ def build_scene_spec(
     spec.visual.quality.numslices = 24
     spec.visual.quality.numstacks = 8
 
-    seed = layout.texture_seed
-    table_mat = add_texture(spec, "table", _table_texture(cond.table_texture, seed), 512, 1.5)
+    look = layout.appearance
+    if look is None:
+        table_data = _table_texture(cond.table_texture, layout.texture_seed)
+    else:
+        table_data = _material_texture(look.table)
+    table_mat = add_texture(spec, "table", table_data, 512, 1.5)
 
     world = spec.worldbody
     # Floor and walls stay untextured: texture sampling dominates the software renderer's cost,
@@ -257,11 +322,16 @@ def build_scene_spec(
             pos=[dx, dy, top + 0.04],
             rgba=[0.2, 0.25, 0.7, 1] if i % 2 else [0.6, 0.15, 0.45, 1],
         )
+    if look is not None:
+        _add_clutter(world, look, top)
     add_objects(spec, layout)  # after the background: geom order is contact order
     for joint in layout.joints:
         if joint.follows is not None:
             couple(spec, joint)
 
+    if look is not None:
+        _add_lights(spec, look, (cx, cy, top))
+        return spec
     az = np.deg2rad(cond.light_azimuth_deg)
     key = cond.light_intensity * 0.7
     world.add_light(
@@ -280,6 +350,54 @@ def build_scene_spec(
         castshadow=False,
     )
     return spec
+
+
+_CLUTTER_GEOMS = {
+    "box": mujoco.mjtGeom.mjGEOM_BOX,
+    "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,
+    "ellipsoid": mujoco.mjtGeom.mjGEOM_ELLIPSOID,
+}
+
+
+def _add_clutter(world: mujoco.MjsBody, look: Appearance, top: float) -> None:
+    """The appearance's clutter standing on the table top (background: geoms `clutter_<i>`)."""
+    for i, item in enumerate(look.clutter):
+        x, y, z = (s / 2 for s in item.size_m)
+        world.add_geom(
+            name=f"clutter_{i}",
+            type=_CLUTTER_GEOMS[item.shape],
+            size=[x, z, 0] if item.shape == "cylinder" else [x, y, z],
+            pos=[*item.xy, top + z],
+            quat=[np.cos(item.yaw_rad / 2), 0, 0, np.sin(item.yaw_rad / 2)],
+            rgba=[*hsv_to_rgb(item.hsv), 1.0],
+        )
+
+
+def _add_lights(spec: mujoco.MjSpec, look: Appearance, centre: tuple[float, float, float]) -> None:
+    """The appearance's lights: a key light from its azimuth and elevation, the overhead fill
+    and the head light, all scaled by its intensity and tinted by its colour temperature."""
+    light = look.lighting
+    tint = light_tint(light.colour_temperature_k)
+    spec.visual.headlight.ambient = (light.ambient * tint).tolist()
+    spec.visual.headlight.diffuse = (0.25 * light.intensity * tint).tolist()
+    az, el = np.deg2rad(light.azimuth_deg), np.deg2rad(light.elevation_deg)
+    cx, cy, top = centre
+    offset = 2.2 * np.array([np.cos(el) * np.sin(az), -np.cos(el) * np.cos(az), np.sin(el)])
+    spec.worldbody.add_light(
+        name="key",
+        pos=[cx + offset[0], cy + offset[1], top + offset[2]],
+        dir=(-offset).tolist(),
+        diffuse=(0.7 * light.intensity * tint).tolist(),
+        specular=[0.1, 0.1, 0.1],
+        castshadow=False,
+    )
+    spec.worldbody.add_light(
+        name="fill",
+        pos=[cx, cy, top + 2.0],
+        dir=[0, 0, -1],
+        diffuse=(0.3 * light.intensity * tint).tolist(),
+        castshadow=False,
+    )
 
 
 def object_geom_ids(model: mujoco.MjModel, object_names: list[str]) -> dict[str, np.ndarray]:

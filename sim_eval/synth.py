@@ -3,8 +3,9 @@
 One episode: sample a task's scene and its scripted demonstration (`SimTask.sample_layout` and
 `SimTask.script`, sim_eval/tasks/), render the head camera's Aria fisheye frames, write the MPS
 outputs through the shared MPS writers (tasks/recordings/mps_format.py) with the noise model
-(sim_eval/noise.py), and the ground truth (sim_eval/ground_truth.py). Everything follows from
-the seed, so one seed gives identical files.
+(sim_eval/noise.py), and the ground truth (sim_eval/ground_truth.py). An appearance preset
+other than `nominal` (sim_eval/appearance.py) changes the table, clutter, lights, body and
+camera. Everything follows from the seed, so one seed gives identical files.
 """
 
 from __future__ import annotations
@@ -27,12 +28,14 @@ from pydantic import BaseModel
 from schemas.constants import NUM_HAND_LANDMARKS, PALM_CENTER
 from schemas.errors import HumanEgoError
 from schemas.geometry import invert_T, transform_points
+from sim_eval.appearance import APPEARANCES, AppearanceName, draw_appearance
 from sim_eval.demonstration import PAPER_MODE, Demonstration, DemoParams
 from sim_eval.fisheye import DEFAULT_CALIBRATION_JSON, T_device_rgb, rgb_calibration
 from sim_eval.ground_truth import write_ground_truth
 from sim_eval.head_camera import HeadCameraRenderer, segment_ids
 from sim_eval.noise import NoiseParams, drift_transforms, hand_tracking_noise
 from sim_eval.scenes import SceneCondition
+from sim_eval.sensor import SensorEffects, exposure_gains, head_motion_px
 from sim_eval.tasks import get_task
 from tasks.recordings import frames as frames_format
 from tasks.recordings import mps_format
@@ -60,6 +63,9 @@ class SynthParams(BaseModel):
     noise: NoiseParams = NoiseParams()
     demo: DemoParams = DemoParams()
     condition: SceneCondition | None = None
+    # Table, clutter, lights, body and camera (sim_eval/appearance.py PRESETS); `nominal` is
+    # the scene built for the colour detector, unchanged.
+    appearance: AppearanceName = "nominal"
 
 
 def episode_name(task: str, seed: int, index: int) -> str:
@@ -111,8 +117,10 @@ def _render_frames(
     objects: dict[str, np.ndarray],
     joints: dict[str, np.ndarray],
     progress: Callable[[], None] | None,
+    sensor: SensorEffects | None = None,
 ) -> Iterator[np.ndarray]:
-    """Stored frames in order, rendered in a second thread so that encoding overlaps rendering.
+    """Stored frames in order, rendered in a second thread so that encoding overlaps rendering,
+    through the sensor's effects if any.
 
     The renderer is created in that thread: an EGL context belongs to the thread that made it.
     """
@@ -138,7 +146,8 @@ def _render_frames(
                         {name: poses[k] for name, poses in objects.items()},
                         {name: q[k] for name, q in joints.items()},
                     )
-                    frames.put(renderer.render_rgb())
+                    image = renderer.render_rgb()
+                    frames.put(image if sensor is None else sensor(k, image))
             finally:
                 renderer.close()
             frames.put(None)
@@ -174,6 +183,11 @@ def generate_episode(
     sim = get_task(task)
     rng = np.random.default_rng(seed)
     layout = sim.sample_layout(rng, p.condition)
+    if p.appearance != "nominal":  # its own stream: the layout and the script stay the same
+        stream = [seed, 2, APPEARANCES.index(p.appearance)]
+        look_rng = np.random.default_rng(np.random.SeedSequence(stream))
+        look = draw_appearance(p.appearance, layout, sim.spec, look_rng)
+        layout = layout.model_copy(update={"appearance": look})
     demo = sim.script(layout, rng, p.demo)
     calibration_json = DEFAULT_CALIBRATION_JSON.read_text()
     camera = rgb_calibration(calibration_json, p.width)
@@ -275,7 +289,17 @@ def generate_episode(
     def make_renderer() -> HeadCameraRenderer:
         return HeadCameraRenderer(sim, layout, calibration_json, p.width, p.render_size, p.fovy_deg)
 
-    images = _render_frames(make_renderer, T_world_rgb, hands, objects, joints, progress)
+    sensor = None
+    if layout.appearance is not None:
+        effects = layout.appearance.camera
+        half_shutter_s = 0.5e-3 * effects.exposure_ms
+        motion_px = head_motion_px(
+            camera,
+            demo.T_world_rgb(t_rgb - half_shutter_s),
+            demo.T_world_rgb(t_rgb + half_shutter_s),
+        )
+        sensor = SensorEffects(effects, exposure_gains(effects, t_rgb), motion_px, p.width)
+    images = _render_frames(make_renderer, T_world_rgb, hands, objects, joints, progress, sensor)
     written = frames_format.write_rgb_video(out_dir, images, p.fps, crf=p.crf, preset=p.preset)
     if written != num_frames:
         raise RuntimeError(f"rendered {written} frames, expected {num_frames}")
