@@ -6,15 +6,18 @@ A task declares its joints in `SceneLayout.joints` and builds the bodies in its 
 giving each moving body its joint with `add_joint` (and `couple` for a joint that follows
 another, e.g. a table top that a crank raises). The rest reads the declaration: the human
 demonstration drives a joint with the hand (`sim_eval.demonstration.JointDrive`) and poses the
-part with `joint_pose`; the head camera sets the joints' positions; the synthetic ground truth
+part with `chain_motion`; the head camera sets the joints' positions; the synthetic ground truth
 records them per frame (`<joint>_q`); the robot environment exposes them to the success check
 and the oracle (`RobotEnv.joint_positions`, never the policy's inputs); the MCAP log carries
 them on `/ground_truth/joints`. A scene without joints writes nothing new anywhere.
 
 Positions are the MuJoCo joint's: radians for a hinge (positive = right-handed about the
 axis), metres for a slide; `q0` is the layout's, so a hinge's value is an absolute angle.
-One level only: a joint's parent body is fixed in the world (a part on a moving part, like a
-spray head on a turning faucet, is not modelled yet).
+A body may carry several joints (a hose's slides); `chain_motion` composes them in declaration
+order. A part on a moving part (Water Flowers' spray head on its swivelling spout) is simulated
+as such on the robot; the human side keeps the parent part at its layout position.
+A joint may have detents (`detents`): positions it clicks into, by a torque the robot
+environment applies every physics step (`detent_force`); MuJoCo has no detent of its own.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ from typing import Literal
 
 import mujoco
 import numpy as np
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, SerializerFunctionWrapHandler, model_serializer
 from scipy.spatial.transform import Rotation
 
 from schemas.geometry import invert_T, make_T
@@ -51,6 +54,27 @@ class ArticulatedJoint(BaseModel):
     # robot and the same relation on the human side (a crank's gear raising a table top).
     follows: str | None = None
     ratio: float = 0.0
+    # Detents: positions the part clicks into. Within `detent_width` of one, a force of up to
+    # `detent_force` (N m or N) pulls it there; further away, none.
+    detents: tuple[float, ...] = ()
+    detent_force: float = Field(0.0, ge=0)
+    detent_width: float = Field(0.05, gt=0)
+
+    @model_serializer(mode="wrap")
+    def _without_detents_as_before(self, handler: SerializerFunctionWrapHandler) -> dict:
+        """A joint without detents serialises as before they existed (scene.json, records)."""
+        data = handler(self)
+        if not self.detents:
+            for key in ("detents", "detent_force", "detent_width"):
+                data.pop(key, None)
+        return data
+
+
+def detent_force(joint: ArticulatedJoint, q: float) -> float:
+    """The generalised force the detents put on the joint at position `q`: the derivative of a
+    Gaussian well at each detent, peaking at `detent_force` one width either side of it."""
+    x = (q - np.asarray(joint.detents)) / joint.detent_width
+    return float(-joint.detent_force * np.sum(x * np.exp(0.5 * (1.0 - x**2))))
 
 
 def add_joint(body: mujoco.MjsBody, joint: ArticulatedJoint, T_world_body: np.ndarray) -> None:
@@ -120,9 +144,13 @@ def joint_motion(joint: ArticulatedJoint, q: np.ndarray) -> np.ndarray:
     return make_T(R, c - R @ c)
 
 
-def joint_pose(joint: ArticulatedJoint, T0_world_body: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """(N, 4, 4) the body's world pose at joint positions `q` (N,), from its layout pose."""
-    return joint_motion(joint, q) @ T0_world_body
+def chain_motion(joints: list[ArticulatedJoint], q: dict[str, np.ndarray]) -> np.ndarray:
+    """(N, 4, 4) the world motion of a body carrying several joints, in declaration order
+    (the product of exponentials in world terms: the first joint is nearest the world)."""
+    motion = joint_motion(joints[0], q[joints[0].name])
+    for joint in joints[1:]:
+        motion = motion @ joint_motion(joint, q[joint.name])
+    return motion
 
 
 def hinge_angle(joint: ArticulatedJoint, points_world: np.ndarray) -> np.ndarray:

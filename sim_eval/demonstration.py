@@ -1,4 +1,4 @@
-"""A scripted human demonstration: head-camera timeline, right-hand motion and object motion.
+"""A scripted human demonstration: head-camera timeline, hand motion and object motion.
 
 Everything is a function of time, so the same script is sampled at RGB frame times, at SLAM
 frame times (hand tracking) and at 1 kHz (the closed-loop trajectory). The timeline follows the
@@ -7,6 +7,9 @@ standing still while manipulating (E.2's MANIP: head below 0.03 m/s and 0.15 rad
 hold of at least 30 frames (E.2's FINISHED). The motion primitives here (`walk_in_and_sweep`,
 `HandScript`'s rest, move and pause, `finish_demonstration`) are shared; a task's script
 (`SimTask.script`, e.g. sim_eval/tasks/serve_bread.py) strings them into its steps.
+A single-arm task scripts the right hand; a bimanual one (sim_eval/tasks/water_flowers.py)
+scripts the left hand too (`HandScript(side="left")`, `SecondHand`): the mirrored hand model,
+its own keys and tremor, on the same head timeline.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ from scipy.interpolate import PchipInterpolator
 from scipy.spatial.transform import Rotation, Slerp
 
 from schemas.geometry import gram_schmidt, invert_T, make_T, transform_points
-from sim_eval.articulation import coupled_positions, hinge_angle, joint_pose
+from sim_eval.articulation import chain_motion, coupled_positions, hinge_angle
 from sim_eval.human import (
     Body,
     hand_landmarks_local,
@@ -219,9 +222,12 @@ class Demonstration:
     tremor: np.ndarray  # (K, 4) hand tremor sinusoids: amplitude, freq Hz, phase, axis
     # Until the first hand keyframe the resting hand moves with the body (walk-in, sweep).
     T_body_rest: np.ndarray
-    mirror_hand: bool = False
+    mirror_hand: bool = False  # the left hand (the mirrored model, left shoulder)
     pushes: tuple[Push, ...] = ()  # objects the hand pushes, in time order
     drives: tuple[JointDrive, ...] = ()  # articulated parts the hand moves, in time order
+    # A bimanual task's left hand: its own keys, tremor, held object and drives on this head
+    # timeline (`mirror_hand` set); None in a single-arm task.
+    left: Demonstration | None = None
 
     def num_frames(self, fps: float) -> int:
         """Frames a recording of it at `fps` holds: one at t = 0, then one every 1 / fps."""
@@ -264,7 +270,7 @@ class Demonstration:
 
     # --- hand ------------------------------------------------------------------------------
     def pinch_pose(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(N, 4, 4) T_world_pinch and (N,) opening of the right hand, with tremor."""
+        """(N, 4, 4) T_world_pinch and (N,) opening of the hand, with tremor."""
         t = np.clip(np.asarray(t_s, dtype=np.float64), 0.0, self.duration_s)
         kt = np.array([k.t for k in self.hand_keys])
         seg = np.clip(np.searchsorted(kt, t, side="right") - 1, 0, len(kt) - 2)
@@ -292,15 +298,18 @@ class Demonstration:
         return T, op
 
     def hand(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Right hand (N, 21, 3) world landmarks, (N, 3) elbow and (N, 3) shoulder positions."""
+        """The hand's (N, 21, 3) world landmarks, (N, 3) elbow and (N, 3) shoulder positions."""
         T_pinch, opening = self.pinch_pose(t_s)
         lm = np.stack(
             [landmarks_world(T, o, self.mirror_hand) for T, o in zip(T_pinch, opening, strict=True)]
         )
         T_head = self.T_world_rgb(t_s)
+        side = "left" if self.mirror_hand else "right"
         body = self.layout.body
-        shoulder = shoulder_position(T_head, body)
-        elbow = np.stack([_elbow(s, w, body) for s, w in zip(shoulder, lm[:, 5], strict=True)])
+        shoulder = shoulder_position(T_head, side, body)
+        elbow = np.stack(
+            [_elbow(s, w, side, body) for s, w in zip(shoulder, lm[:, 5], strict=True)]
+        )
         return lm, elbow, shoulder
 
     def grasped(self, t_s: np.ndarray) -> np.ndarray:
@@ -313,11 +322,12 @@ class Demonstration:
         hand (`JointDrive`), the coupled ones their leader, the others stay at q0."""
         t = np.asarray(t_s, dtype=np.float64)
         driven: dict[str, np.ndarray] = {}
-        for drive in self.drives:
+        hands = (self,) if self.left is None else (self, self.left)
+        for hand, drive in ((h, d) for h in hands for d in h.drives):
             joint = self.layout.joint(drive.joint)
             n = max(2, int(np.ceil((drive.t_end_s - drive.t_start_s) * DRIVE_SAMPLE_HZ)) + 1)
             ts = np.linspace(drive.t_start_s, drive.t_end_s, n)
-            pinch = self.pinch_pose(ts)[0][:, :3, 3]
+            pinch = hand.pinch_pose(ts)[0][:, :3, 3]
             if joint.kind == "hinge":
                 moved = hinge_angle(joint, pinch)
             else:
@@ -328,28 +338,38 @@ class Demonstration:
 
     def object_poses(self, t_s: np.ndarray) -> dict[str, np.ndarray]:
         """(N, 4, 4) T_world_object per object: the held object rides in the pinch while held,
-        a part on a joint moves with its joint."""
+        a part on joints moves with them (several on one body compose in declaration order)."""
         t = np.asarray(t_s, dtype=np.float64)
         poses = {o.name: np.repeat(o.T[None], len(t), axis=0) for o in self.layout.objects}
         if self.layout.joints:
             q = self.joint_positions(t)
-            for joint in self.layout.joints:
-                if joint.object is not None:
-                    T0 = self.layout.object(joint.object).T
-                    poses[joint.object] = joint_pose(joint, T0, q[joint.name])
-            if self.held_object in self.layout.articulated_objects:
-                return poses  # held, it moves on its joint, not in the pinch
+            for name in self.layout.articulated_objects:
+                joints = [j for j in self.layout.joints if j.object == name]
+                poses[name] = chain_motion(joints, q) @ self.layout.object(name).T
+        if self.left is not None:
+            self.left._carry(poses, t)
+        if self.held_object in self.layout.articulated_objects:
+            return poses  # held, it moves on its joint, not in the pinch
+        self._carry(poses, t)
+        for push in self.pushes:
+            p0 = self.pinch_pose(np.array([push.t_start_s]))[0][0, :2, 3]
+            p = self.pinch_pose(np.clip(t, push.t_start_s, push.t_end_s))[0][:, :2, 3]
+            poses[push.object][:, :2, 3] += p - p0
+        return poses
+
+    def _carry(self, poses: dict[str, np.ndarray], t: np.ndarray) -> None:
+        """Move the held object (unless a joint moves it) with the pinch while held."""
+        if self.held_object in self.layout.articulated_objects:
+            return
         held = self.grasped(t)
         T_pinch, _ = self.pinch_pose(np.where(held, t, self.t_attach_s))
         carried = T_pinch @ self.T_pinch_object
         final = self.pinch_pose(np.array([self.t_detach_s]))[0][0] @ self.T_pinch_object
         poses[self.held_object][held] = carried[held]
         poses[self.held_object][t >= self.t_detach_s] = final
-        for push in self.pushes:
-            p0 = self.pinch_pose(np.array([push.t_start_s]))[0][0, :2, 3]
-            p = self.pinch_pose(np.clip(t, push.t_start_s, push.t_end_s))[0][:, :2, 3]
-            poses[push.object][:, :2, 3] += p - p0
-        return poses
+
+
+MIRROR_X = np.array([-1.0, 1.0, 1.0])  # the left side of the body from the right's
 
 
 def body_frame(T_world_rgb: np.ndarray) -> np.ndarray:
@@ -362,19 +382,25 @@ def body_frame(T_world_rgb: np.ndarray) -> np.ndarray:
     return make_T(np.stack([right, forward, up], axis=-1), T_world_rgb[:, :3, 3])
 
 
-def shoulder_position(T_world_rgb: np.ndarray, body: Body = Body()) -> np.ndarray:
-    """(N, 3) right shoulder (the torso does not pitch with the head)."""
-    return transform_points(body_frame(T_world_rgb), np.array(body.shoulder_in_body_m))
+def shoulder_position(
+    T_world_rgb: np.ndarray, side: str = "right", body: Body = Body()
+) -> np.ndarray:
+    """(N, 3) the shoulder of one side (the torso does not pitch with the head)."""
+    right = np.array(body.shoulder_in_body_m)
+    in_body = right if side == "right" else right * MIRROR_X
+    return transform_points(body_frame(T_world_rgb), in_body)
 
 
-def _elbow(shoulder: np.ndarray, wrist: np.ndarray, body: Body = Body()) -> np.ndarray:
+def _elbow(
+    shoulder: np.ndarray, wrist: np.ndarray, side: str = "right", body: Body = Body()
+) -> np.ndarray:
     """Elbow of the body's upper arm and forearm, bending down and outwards. A wrist out of
     reach (a person leaning over the table) keeps the upper arm's length and stretches the
     forearm, which is drawn from this elbow to the wrist."""
     from sim_eval.human import _two_link_ik
 
-    lengths = (body.upper_arm_m, body.forearm_m)
-    joint, _ = _two_link_ik(shoulder, wrist, lengths, hint=np.array([0.5, -0.4, -0.8]))
+    hint = np.array([0.5, -0.4, -0.8]) * (1.0 if side == "right" else MIRROR_X)
+    joint, _ = _two_link_ik(shoulder, wrist, (body.upper_arm_m, body.forearm_m), hint=hint)
     return joint
 
 
@@ -451,8 +477,9 @@ def walk_in_and_sweep(
 
 
 class HandScript:
-    """The right hand's keyframes, one motion primitive at a time: each step is a minimum-jerk
-    segment from the last key (`Demonstration.pinch_pose`), its duration from a speed."""
+    """One hand's keyframes (the right's unless `side` says left), one motion primitive at a
+    time: each step is a minimum-jerk segment from the last key (`Demonstration.pinch_pose`),
+    its duration from a speed."""
 
     def __init__(
         self,
@@ -461,12 +488,16 @@ class HandScript:
         rng: np.random.Generator,
         hp: HandParams,
         speed: float,
+        side: str = "right",
     ) -> None:
         self.rng, self.hp, self.table_h, self.speed = rng, hp, table_h, speed
         T_head_manip = make_T(_view_rotation(head.manip_ypr)[0] @ _R_VIEW_RGB, head.keys[-1].pos)
-        shoulder = shoulder_position(T_head_manip[None])[0]
-        self.rest_pos = shoulder + np.array([0.04, 0.02, -0.6])  # arm hanging by the side
-        self.R_rest = pinch_rotation(np.array([0.0, 1.0, 0.0]), np.array([0.1, 0.0, -1.0]))
+        shoulder = shoulder_position(T_head_manip[None], side)[0]
+        # The arm hangs by the side; the left hand's pose is the right's mirror image (its
+        # pinch frame's x and y mirrored: the mirrored model's frame, sim_eval/human.py).
+        mirror = np.ones(3) if side == "right" else MIRROR_X
+        self.rest_pos = shoulder + np.array([0.04, 0.02, -0.6]) * mirror
+        self.R_rest = pinch_rotation(np.array([0.0, 1.0, 0.0]), np.array([0.1, 0.0, -1.0]) * mirror)
         self.keys: list[HandKey] = []
 
     @property
@@ -550,6 +581,48 @@ def turn_between(R_a: np.ndarray, R_b: np.ndarray, fraction: float) -> np.ndarra
     return Slerp([0, 1], Rotation.from_matrix([R_a, R_b]))(fraction).as_matrix()
 
 
+@dataclass(frozen=True)
+class SecondHand:
+    """A bimanual task's left hand for `finish_demonstration`: its script (`side="left"`), the
+    object it holds between attach and detach, and the joints it drives."""
+
+    script: HandScript
+    held: str
+    t_attach_s: float
+    t_detach_s: float
+    drives: tuple[JointDrive, ...] = ()
+
+
+def _tremor(rng: np.random.Generator, hp: HandParams) -> np.ndarray:
+    """(6, 4) a hand's tremor and slow wander sinusoids: amplitude, freq Hz, phase, axis."""
+    return np.array(
+        [
+            [hp.tremor_m * rng.uniform(0.5, 1.0), rng.uniform(7, 11), rng.uniform(0, 2 * np.pi), ax]
+            for ax in range(3)
+        ]
+        + [
+            [
+                hp.wander_m * rng.uniform(0.5, 1.0),
+                rng.uniform(0.3, 0.7),
+                rng.uniform(0, 2 * np.pi),
+                ax,
+            ]
+            for ax in range(3)
+        ]
+    )
+
+
+def _attach_poses(demo: Demonstration, t_manip_s: float) -> None:
+    """Fix the resting hand's place in the body frame at the start of manipulation (sway
+    included), so that it does not jump when the keyframes take over, and the held object's
+    pose in the pinch frame at the moment of attachment (tremor included)."""
+    T_body = body_frame(demo.T_world_rgb(np.array([t_manip_s])))[0]
+    object.__setattr__(demo, "T_body_rest", invert_T(T_body) @ demo.hand_keys[0].T_world_pinch)
+    T_pinch_at_attach = demo.pinch_pose(np.array([demo.t_attach_s]))[0][0]
+    T_object = demo.layout.object(demo.held_object).T
+    object.__setattr__(demo, "T_pinch_object", invert_T(T_pinch_at_attach) @ T_object)
+
+
 def finish_demonstration(
     layout: SceneLayout,
     head: HeadTimeline,
@@ -560,18 +633,23 @@ def finish_demonstration(
     tl: TimelineParams,
     pushes: tuple[Push, ...] = (),
     drives: tuple[JointDrive, ...] = (),
+    left: SecondHand | None = None,
 ) -> Demonstration:
-    """End the manipulation with the hand back at rest, hold still (E.2's FINISHED), and add
-    the head's sway and the hand's tremor; `held` rides in the pinch between attach and detach
-    (or on its joint, an articulated part), each of `pushes` slides with the hand and each of
-    `drives` moves its joint with it."""
+    """End the manipulation with the hand (both hands, with `left`) back at rest, hold still
+    (E.2's FINISHED), and add the head's sway and the hands' tremor; `held` rides in the pinch
+    between attach and detach (or on its joint, an articulated part), each of `pushes` slides
+    with the hand and each of `drives` moves its joint with it."""
     rng, hp = hand.rng, hand.hp
     keys, bounds = head.keys, head.bounds
-    t_done = hand.t
+    t_done = hand.t if left is None else max(hand.t, left.script.t)
     bounds.append(("manipulation", head.t_manip_s, t_done))
     hold = uniform(rng, tl.hold_s)
     duration = t_done + hold
-    hand.pause(hold)
+    if left is None:
+        hand.pause(hold)
+    else:  # the hand that finished first waits at rest for the other
+        for script in (hand, left.script):
+            script.pause(duration - script.t)
     bounds.append(("hold", t_done, duration + 1e-9))
     keys.append(HeadKey(duration, keys[-1].pos.copy(), head.manip_ypr.copy()))
 
@@ -595,21 +673,27 @@ def finish_demonstration(
             for ch in range(3, 6)
         ]
     )
-    tremor = np.array(
-        [
-            [hp.tremor_m * rng.uniform(0.5, 1.0), rng.uniform(7, 11), rng.uniform(0, 2 * np.pi), ax]
-            for ax in range(3)
-        ]
-        + [
-            [
-                hp.wander_m * rng.uniform(0.5, 1.0),
-                rng.uniform(0.3, 0.7),
-                rng.uniform(0, 2 * np.pi),
-                ax,
-            ]
-            for ax in range(3)
-        ]
-    )
+    tremor = _tremor(rng, hp)
+    left_demo = None
+    if left is not None:  # drawn after the right hand's: a single-arm task's draws are as before
+        left_demo = Demonstration(
+            layout=layout,
+            duration_s=duration,
+            phase_bounds=bounds,
+            sweep_kind=head.sweep_kind,
+            head_keys=keys,
+            hand_keys=left.script.keys,
+            held_object=left.held,
+            t_attach_s=left.t_attach_s,
+            t_detach_s=left.t_detach_s,
+            T_pinch_object=np.eye(4),
+            sway=sway,
+            tremor=_tremor(rng, hp),
+            T_body_rest=np.eye(4),
+            mirror_hand=True,
+            drives=left.drives,
+        )
+        _attach_poses(left_demo, head.t_manip_s)
     demo = Demonstration(
         layout=layout,
         duration_s=duration,
@@ -626,13 +710,7 @@ def finish_demonstration(
         T_body_rest=np.eye(4),
         pushes=pushes,
         drives=drives,
+        left=left_demo,
     )
-    # The resting hand's place in the body frame at the start of manipulation (sway included),
-    # so that it does not jump when the keyframes take over.
-    T_body = body_frame(demo.T_world_rgb(np.array([head.t_manip_s])))[0]
-    object.__setattr__(demo, "T_body_rest", invert_T(T_body) @ hand.keys[0].T_world_pinch)
-    # The held object's pose in the pinch frame at the moment of attachment (tremor included).
-    T_pinch_at_attach = demo.pinch_pose(np.array([t_attach_s]))[0][0]
-    T_object = layout.object(held).T
-    object.__setattr__(demo, "T_pinch_object", invert_T(T_pinch_at_attach) @ T_object)
+    _attach_poses(demo, head.t_manip_s)
     return demo

@@ -29,6 +29,7 @@ from pydantic import BaseModel, Field
 from schemas.constants import HANDS
 from schemas.geometry import invert_T, make_T
 from schemas.task_specs import TaskSpec
+from sim_eval.articulation import ArticulatedJoint, detent_force
 from sim_eval.ik import ArmIK, ee_pose_world
 from sim_eval.robot import GRIPPER_MAX_M, RobotModel, RobotSceneParams, build_robot_model
 from sim_eval.scenes import SceneCondition
@@ -148,6 +149,14 @@ class RobotEnv:
         self.joint_qpos = {j.name: self.model.joint(j.name).qposadr[0] for j in layout.joints}
         return self.observe()
 
+    def _detents(self) -> list[tuple[ArticulatedJoint, int, int]]:
+        """(joint, qpos address, dof address) of each articulated joint with detents."""
+        return [
+            (j, self.model.joint(j.name).qposadr[0], self.model.joint(j.name).dofadr[0])
+            for j in self.robot.layout.joints
+            if j.detents
+        ]
+
     def _place_arms(self, q: dict[str, np.ndarray]) -> None:
         """Put each arm at rest at joint positions `q`, grippers open."""
         for side, arm in self.robot.arms.items():
@@ -160,10 +169,12 @@ class RobotEnv:
         self._q_target = np.stack([q[s] for s in HANDS])
 
     def _start_pose(self, side: str, rng: np.random.Generator) -> np.ndarray:
-        """IK for a random reachable pose above the anchor object (appendix D.2); a far
-        object needs the fingers pitched away from the base, 5° more per failed try."""
+        """IK for a random reachable pose above the anchor object (appendix D.2; or the arm's
+        own part, `SimTask.start_above`); a far object needs the fingers pitched away from the
+        base, 5° more per failed try."""
         p = self.params
-        anchor = self.robot.layout.object(self.task_spec.anchor).T
+        above = self.task.start_above.get(side, self.task_spec.anchor)
+        anchor = self.robot.layout.object(above).T
         away = anchor[:3, 3] - self.robot.arms[side].T_world_base[:3, 3]
         q0 = np.array([0.0, 1.0, 1.0, 0.0, 0.0, 0.0])
         for attempt in range(START_POSE_TRIES):
@@ -196,10 +207,13 @@ class RobotEnv:
         start = time.perf_counter()
         n = max(1, round(duration_s / self.model.opt.timestep))
         q_from = self._q_target
+        detents = self._detents()
         for i in range(n):
             q = q_from + (q_target - q_from) * (i + 1) / n
             for h, arm in enumerate(self.robot.arms.values()):
                 self.data.ctrl[arm.actuators] = q[h]
+            for joint, qadr, dof in detents:
+                self.data.qfrc_applied[dof] = detent_force(joint, self.data.qpos[qadr])
             mujoco.mj_step(self.model, self.data)
         self._q_target = q_target.copy()
         self.times.physics_s += time.perf_counter() - start

@@ -86,16 +86,19 @@ def upload_episode_seed(name: str) -> tuple[str, int] | None:
 
 
 def _hands_at(demo: Demonstration, t_s: np.ndarray) -> dict[str, np.ndarray]:
-    """Right-hand arrays at times; the left hand is absent in single-arm tasks (NaN)."""
+    """Both hands' arrays at times; the left hand is absent in single-arm tasks (NaN)."""
     lm, elbow, shoulder = demo.hand(t_s)
-    nan = np.full_like(lm, np.nan)
+    if demo.left is not None:
+        left = demo.left.hand(t_s)
+    else:
+        left = (np.full_like(lm, np.nan), np.full_like(elbow, np.nan), np.full_like(elbow, np.nan))
     return {
         "right_landmarks_world": lm,
         "right_elbow_world": elbow,
         "right_shoulder_world": shoulder,
-        "left_landmarks_world": nan,
-        "left_elbow_world": np.full_like(elbow, np.nan),
-        "left_shoulder_world": np.full_like(shoulder, np.nan),
+        "left_landmarks_world": left[0],
+        "left_elbow_world": left[1],
+        "left_shoulder_world": left[2],
     }
 
 
@@ -136,12 +139,13 @@ def _render_frames(
                         return
                     renderer.set_state(
                         T_world_rgb[k],
-                        {
-                            "right": (
-                                hands["right_landmarks_world"][k],
-                                hands["right_elbow_world"][k],
-                                hands["right_shoulder_world"][k],
+                        {  # an absent hand's NaN landmarks hide it
+                            side: (
+                                hands[f"{side}_landmarks_world"][k],
+                                hands[f"{side}_elbow_world"][k],
+                                hands[f"{side}_shoulder_world"][k],
                             )
+                            for side in ("left", "right")
                         },
                         {name: poses[k] for name, poses in objects.items()},
                         {name: q[k] for name, q in joints.items()},
@@ -219,6 +223,8 @@ def generate_episode(
     joints = demo.joint_positions(t_rgb) if layout.joints else {}
     names = [o.name for o in layout.objects]
     lm_in_view = _in_view(camera, T_world_rgb, hands["right_landmarks_world"])
+    left_in_view = _in_view(camera, T_world_rgb, hands["left_landmarks_world"])
+    left_grasp = demo.left.grasped(t_rgb) if demo.left else np.zeros(num_frames, dtype=bool)
     phases = demo.phase_at(t_rgb)
     sweep_mode = PAPER_MODE["sweep_pan" if demo.sweep_kind == "pan" else "sweep_walk"]
     columns: dict[str, np.ndarray] = {
@@ -232,9 +238,9 @@ def generate_episode(
         "right_in_view": lm_in_view[:, PALM_CENTER],
         "right_landmarks_in_view": lm_in_view.sum(axis=1),
         "right_grasp": demo.grasped(t_rgb),
-        "left_in_view": np.zeros(num_frames, dtype=bool),
-        "left_landmarks_in_view": np.zeros(num_frames, dtype=np.int64),
-        "left_grasp": np.zeros(num_frames, dtype=bool),
+        "left_in_view": left_in_view[:, PALM_CENTER],
+        "left_landmarks_in_view": left_in_view.sum(axis=1),
+        "left_grasp": left_grasp,
     }
     for name in names:
         columns[f"{name}_T_world"] = objects[name]
@@ -250,10 +256,10 @@ def generate_episode(
     T_world_device_slam = demo.T_world_rgb(t_slam) @ invert_T(T_dev_rgb)
     lm_slam = np.full((num_slam, 2, NUM_HAND_LANDMARKS, 3), np.nan)
     lm_slam[:, 1] = demo.hand(t_slam)[0]
-    tracked = np.zeros((num_slam, 2), dtype=bool)
-    tracked[:, 1] = _in_view(camera, demo.T_world_rgb(t_slam), lm_slam[:, 1, PALM_CENTER][:, None])[
-        :, 0
-    ]
+    if demo.left is not None:  # MPS order: left hand first (tasks/recordings/mps_format.py)
+        lm_slam[:, 0] = demo.left.hand(t_slam)[0]
+    palms = lm_slam[:, :, PALM_CENTER]
+    tracked = _in_view(camera, demo.T_world_rgb(t_slam), palms)  # NaN (absent): untracked
     lm_device = transform_points(invert_T(T_world_device_slam)[:, None, None], lm_slam)
     lm_noisy, confidence = hand_tracking_noise(lm_device, tracked, p.slam_fps, p.noise, noise_rng)
     t_traj = seconds(traj_us * 1000)
@@ -320,15 +326,19 @@ def generate_episode(
         "grasp_ns": [t0_ns + int(demo.t_attach_s * 1e9), t0_ns + int(demo.t_detach_s * 1e9)],
         "noise": p.noise.model_dump(mode="json"),
     }
+    if demo.left is not None:  # a bimanual task: the left hand's grasp, like grasp_ns
+        left_ns = [demo.left.t_attach_s, demo.left.t_detach_s]
+        scene["left_grasp_ns"] = [t0_ns + int(t * 1e9) for t in left_ns]
     if demo.pushes:  # a multi-step task's pushes: (object, start, end) like grasp_ns
         scene["push_ns"] = [
             [push.object, t0_ns + int(push.t_start_s * 1e9), t0_ns + int(push.t_end_s * 1e9)]
             for push in demo.pushes
         ]
-    if demo.drives:  # the articulated parts the hand moves: (joint, start, end)
+    drives = demo.drives + (demo.left.drives if demo.left else ())
+    if drives:  # the articulated parts the hands move: (joint, start, end)
         scene["drive_ns"] = [
             [drive.joint, t0_ns + int(drive.t_start_s * 1e9), t0_ns + int(drive.t_end_s * 1e9)]
-            for drive in demo.drives
+            for drive in drives
         ]
     write_ground_truth(out_dir, columns, scene)
     return out_dir

@@ -8,8 +8,8 @@ an argument and never name a task. `sim_eval.tasks.get_task` finds one by name.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 from schemas.errors import HumanEgoError
@@ -47,6 +47,8 @@ class SimTask:
     # Where the arm's random start region sits (sim_eval/env.py EnvParams: above the anchor),
     # moved by this world offset: a handle under a table top is approached from in front.
     start_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # A bimanual task's arms start above their own parts (arm -> object); unnamed: the anchor.
+    start_above: Mapping[str, str] = field(default_factory=dict)
 
     @property
     def name(self) -> str:
