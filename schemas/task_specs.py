@@ -235,8 +235,51 @@ ADJUST_TABLE = TaskSpec(
     max_episode_s=45.0,
 )
 
+# Appendix D.2, Water Flowers (issue 31): both arms. The left pulls the spray head out of the
+# faucet and holds it over the flower pot, then the right flicks the valve handle open: the
+# active anchor moves from the spray head to the handle. The handle is a part on a hinge; the
+# spray head hangs on its hose (slides), which latching treats as a rigid grasp for now.
+WATER_FLOWERS = TaskSpec(
+    name="water_flowers",
+    description=(
+        "With the left hand pull the spray head down out of the faucet and hold it pointing"
+        " down just above the flower pot; then with the right hand flick the valve handle to the"
+        " right to open the valve."
+    ),
+    objects=[
+        ObjectSpec(
+            name="spray_head",
+            prompt="teal faucet spray head",
+            appearance=AppearanceHint(
+                hsv_low=(84, 150, 90), hsv_high=(100, 255, 255), min_area_frac=0.0003
+            ),
+            elongated=True,
+        ),
+        ObjectSpec(
+            name="valve_handle",
+            prompt="red faucet lever handle",
+            appearance=AppearanceHint(
+                hsv_low=(0, 150, 80), hsv_high=(7, 255, 255), min_area_frac=0.0002
+            ),
+            joint="hinge",
+        ),
+        ObjectSpec(
+            name="flower_pot",
+            prompt="terracotta flower pot",
+            appearance=AppearanceHint(
+                hsv_low=(8, 140, 90), hsv_high=(18, 255, 255), min_area_frac=0.0005
+            ),
+        ),
+    ],
+    anchor="spray_head",
+    later_anchors=["valve_handle"],
+    arms=["left", "right"],
+    scene="water_flowers",
+    max_episode_s=40.0,
+)
+
 _TASK_SPECS: dict[str, TaskSpec] = {
-    spec.name: spec for spec in (SERVE_BREAD, DOWNSTACK_CUPS, ADJUST_TABLE)
+    spec.name: spec for spec in (SERVE_BREAD, DOWNSTACK_CUPS, ADJUST_TABLE, WATER_FLOWERS)
 }
 assert DEFAULT_TASK in _TASK_SPECS
 

@@ -166,7 +166,7 @@ def test_the_deployment_forms_offer_every_registered_task():
     from flows.preprocess import preprocess
     from flows.retrain import retrain_and_evaluate
 
-    tasks = {"serve_bread", "downstack_cups", "adjust_table"}
+    tasks = {"serve_bread", "downstack_cups", "adjust_table", "water_flowers"}
     schema = parameter_schema(retrain_and_evaluate.fn).model_dump()
     assert tasks <= set(schema["properties"]["task"]["enum"])
     # Preprocessing lists them but takes a lab's declared task too (no enum to enforce).

@@ -121,7 +121,9 @@ def test_serve_bread_is_registered_with_its_spec() -> None:
 def test_a_registered_task_is_found_by_name_here_and_by_preprocessing(poke_box) -> None:
     assert get_task("poke_box") is poke_box
     assert get_task_spec("poke_box") is BOX  # what ingest and preprocessing look up
-    assert task_names() == ["adjust_table", "downstack_cups", "poke_box", "serve_bread"]
+    assert task_names() == [
+        "adjust_table", "downstack_cups", "poke_box", "serve_bread", "water_flowers"
+    ]  # fmt: skip
 
 
 def test_an_unknown_task_is_one_line_naming_the_known_ones(poke_box) -> None:
@@ -129,13 +131,13 @@ def test_an_unknown_task_is_one_line_naming_the_known_ones(poke_box) -> None:
         get_task("serve_bred")
     assert str(error.value) == (
         "unknown task 'serve_bred': expected one of adjust_table, downstack_cups, poke_box,"
-        " serve_bread"
+        " serve_bread, water_flowers"
     )
     result = CliRunner().invoke(app, ["evaluate", "--policy", "oracle", "--task", "serve_bred"])
     assert result.exit_code == 1
     assert result.output.strip().splitlines() == [
         "error: unknown task 'serve_bred': expected one of adjust_table, downstack_cups,"
-        " poke_box, serve_bread"
+        " poke_box, serve_bread, water_flowers"
     ]
 
 

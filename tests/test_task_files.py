@@ -64,7 +64,7 @@ def test_evaluating_a_declared_task_says_it_has_no_simulation(data_dir: Path) ->
     assert result.exit_code == 1
     assert result.output.strip().splitlines() == [
         "error: task 'cup_saucer' has no simulation: simulated tasks are"
-        " adjust_table, downstack_cups, serve_bread"
+        " adjust_table, downstack_cups, serve_bread, water_flowers"
     ]
 
 

@@ -81,7 +81,8 @@ def test_unknown_task_is_rejected(aria_upload: Path) -> None:
     with pytest.raises(
         UnknownTaskError,
         match=(
-            "unknown task 'fold_laundry': expected one of adjust_table, downstack_cups, serve_bread"
+            "unknown task 'fold_laundry': expected one of adjust_table, downstack_cups,"
+            " serve_bread, water_flowers"
         ),
     ):
         validate_recording(aria_upload, "fold_laundry")
