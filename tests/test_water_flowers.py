@@ -190,8 +190,8 @@ def test_failure_left_b_the_head_slips_when_carried_past_its_hose(tmp_path):
 
 
 def test_failure_left_c_the_nozzle_held_beside_the_pot(tmp_path):
-    # The right flicks too little, so the valve never opens: the left's miss is the verdict.
-    trial = _trial(tmp_path, oracle={"pot_offset_m": (0.06, 0.0), "flick_rad": 0.2}, max_s=15.0)
+    # The right waits for a nozzle over the pot, which never comes: the left's miss it is.
+    trial = _trial(tmp_path, oracle={"pot_offset_m": (0.06, 0.0)}, max_s=15.0)
     assert trial.failure_mode == "left_not_above_pot"
 
 

@@ -29,7 +29,7 @@ from pydantic import BaseModel, Field
 from scipy.spatial.transform import Rotation
 
 from schemas.constants import HANDS
-from schemas.geometry import make_T
+from schemas.geometry import make_T, rotation_angle
 from schemas.task_specs import WATER_FLOWERS
 from sim_eval.articulation import ArticulatedJoint, add_joint
 from sim_eval.demonstration import (
@@ -563,14 +563,20 @@ class _ArmOracle(StepOracle):
         super().reset(env)
         self.side, self.ik = HANDS.index(self.arm), env.ik[self.arm]
 
-    def _pick_rotation(self, pitches_deg, fingers_xy, points) -> np.ndarray:
-        """The first of the pitches (either jaw sign) at which every point is reachable."""
+    def _pick_rotation(self, pitches_deg, fingers_xy, poses, R_now: np.ndarray) -> np.ndarray:
+        """The first of the pitches at which every pose `poses(R)` is reachable; of the two
+        symmetric jaw directions, the one nearer the arm's rotation `R_now` first (the other
+        can take the wrist past its joint limit on the way)."""
+        signs = sorted(
+            (-1.0, 1.0),
+            key=lambda s: rotation_angle(R_now, _ee_rotation(fingers_xy, 0.0, s)),
+        )
         for pitch in pitches_deg:
-            for sign in (-1.0, 1.0):
+            for sign in signs:
                 R = _ee_rotation(fingers_xy, np.deg2rad(pitch), sign)
-                if self._reachable([make_T(R, point) for point in points]):
+                if self._reachable(poses(R)):
                     return R
-        return _ee_rotation(fingers_xy, np.deg2rad(pitches_deg[0]), -1.0)
+        return _ee_rotation(fingers_xy, np.deg2rad(pitches_deg[0]), signs[0])
 
 
 class SprayHeadOracle(_ArmOracle):
@@ -595,6 +601,10 @@ class SprayHeadOracle(_ArmOracle):
         below = HEAD_HALF_LENGTH_M - HEAD_IN_SOCKET_M - self.params.head_grasp_below_m
         return T_head[:3, :3] @ np.array([0.0, 0.0, below]) + T_head[:3, 3]
 
+    def _front(self, R: np.ndarray, grasp: np.ndarray) -> np.ndarray:
+        """The pre-grasp: back from the grasp along the fingers."""
+        return make_T(R, grasp - self.params.approach_back_m * R[:, 1])
+
     def _head_goal(self, name: str) -> np.ndarray:
         """Where the head should be at the end of the pull or the carry."""
         p, T0 = self.params, self._T_head_grasped
@@ -614,10 +624,14 @@ class SprayHeadOracle(_ArmOracle):
         grasp = self._grasp_point(T_head)
         if self._R is None:
             fingers = grasp[:2] - self.env.robot.arms[self.arm].T_world_base[:2, 3]
-            pre = grasp - p.approach_back_m * _ee_rotation(fingers, 0.0, 1.0)[:, 1]
-            self._R = self._pick_rotation(p.head_pitches_deg, fingers, [grasp, pre])
+            self._R = self._pick_rotation(
+                p.head_pitches_deg,
+                fingers,
+                lambda R: [make_T(R, grasp), self._front(R, grasp)],
+                T_world_ee[:3, :3],
+            )
         if name == "front":
-            return make_T(self._R, grasp - p.approach_back_m * self._R[:, 1])
+            return self._front(self._R, grasp)
         if name == "approach":
             return make_T(self._R, grasp)
         if name == "close":
@@ -635,8 +649,9 @@ class SprayHeadOracle(_ArmOracle):
 
     @property
     def ready(self) -> bool:
-        """The nozzle is over the pot: the right arm may open the valve (D.2's ordering)."""
-        return self.phase == "done"
+        """The left holds the nozzle over the pot (the check's test): the right arm may open
+        the valve (D.2's ordering); a left arm that timed out of its steps is not ready."""
+        return self.phase == "done" and WaterFlowersCheck().over_pot(water_snapshot(self.env))
 
 
 class ValveOracle(_ArmOracle):
@@ -656,25 +671,31 @@ class ValveOracle(_ArmOracle):
         super().reset(env)
         self._R0: np.ndarray | None = None  # the grasp's rotation with the valve closed
 
-    def _pose(self, angle: float) -> np.ndarray:
+    def _pose(self, angle: float, R_now: np.ndarray) -> np.ndarray:
         """The grasp pose on the lever at a valve angle: it turns with the lever."""
         p, layout = self.params, self.env.robot.layout
         if self._R0 is None:
             points = [_lever_point(layout, a, p.lever_grasp_m) for a in (0.0, p.flick_rad)]
-            self._R0 = self._pick_rotation(p.lever_pitches_deg, np.array([0.0, 1.0]), points)
+            self._R0 = self._pick_rotation(
+                p.lever_pitches_deg, np.array([0.0, 1.0]),
+                lambda R: [make_T(R, points[0] - p.approach_back_m * R[:, 1]), make_T(R, points[0]),
+                           make_T(_rotz(p.flick_rad) @ R, points[1])],
+                R_now,
+            )  # fmt: skip
         return make_T(_rotz(angle) @ self._R0, _lever_point(layout, angle, p.lever_grasp_m))
 
     def _goal(self, name: str, T_world_ee: np.ndarray) -> np.ndarray:
         p = self.params
         angle = self.env.joint_positions()[VALVE]
+        R_now = T_world_ee[:3, :3]
         if name in ("pre", "wait"):
-            T = self._pose(angle)
+            T = self._pose(angle, R_now)
             return make_T(T[:3, :3], T[:3, 3] - p.approach_back_m * T[:3, 1])
         if name == "descend":
-            return self._pose(angle)
+            return self._pose(angle, R_now)
         if name == "close":
             return self._hold
-        return self._pose(p.flick_rad)
+        return self._pose(p.flick_rad, R_now)
 
     def _finished(self, name: str, T_world_ee, goal, elapsed: float) -> bool:
         if name == "wait":
