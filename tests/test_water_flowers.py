@@ -11,11 +11,14 @@ import numpy as np
 import pytest
 
 from schemas.constants import INDEX_TIP, THUMB_TIP, WRIST
+from schemas.geometry import make_T
 from sim_eval.articulation import detent_force
+from sim_eval.controller import ChunkController
 from sim_eval.env import EnvParams, RobotCommand, RobotEnv
 from sim_eval.evaluate import AgentSpec, EvalParams, OracleAgent, run_evaluation, run_trial
 from sim_eval.ground_truth import read_ground_truth
 from sim_eval.mcap_log import read_log
+from sim_eval.oracle import ScriptedChunk
 from sim_eval.robot import build_robot_model
 from sim_eval.scenes import SceneLayout
 from sim_eval.synth import SynthParams, generate_episode
@@ -250,3 +253,31 @@ def test_a_robot_scene_builds_both_arms_and_every_part():
     robot = build_robot_model(TASK, layout)
     assert set(robot.object_geoms) == {wf.HEAD, wf.HANDLE, wf.POT}
     assert all(len(ids) for ids in robot.object_geoms.values())
+
+
+def test_the_controller_gates_and_cages_each_arm_on_its_own():
+    """One bimanual chunk (G.3): the left's plan closes at a pose 10 cm away while the right's
+    jumps 1 m; the left's close gate holds its close until it arrives, the right alone is
+    caged, and each arm's EMA follows its own plan."""
+    controller = ChunkController()
+    T0 = np.stack([make_T(np.eye(3), np.array([-0.2, 0.0, 0.5])), make_T(np.eye(3), np.zeros(3))])
+    controller.reset(T0)
+    K = 50
+    positions = np.repeat(T0[None, :, :3, 3], K, axis=0)
+    positions[:, 0] += [0.1, 0.0, 0.0]  # the left goes to its close pose
+    positions[:, 1] += [1.0, 0.0, 0.0]  # the right jumps
+    grasp = np.zeros((K, 2))
+    grasp[:, 0] = 1.0
+    chunk = ScriptedChunk(positions, np.repeat(T0[None, :, :3, :3], K, axis=0), grasp,
+                          np.ones(2, dtype=bool))  # fmt: skip
+    measured = T0.copy()
+    measured[:, 0, 3] += 0.01  # both arms on their way, 0.1 m/s
+    first = controller.update(chunk, measured)
+    assert not first.closed[0] and not first.closed[1]  # the left's close waits for the arm
+    assert first.caged[1] and not first.caged[0]
+    assert np.linalg.norm(first.T_ref_ee[1, :3, 3] - T0[1, :3, 3]) == pytest.approx(0.08)
+    assert first.T_ref_ee[0, 0, 3] == pytest.approx(-0.2 + 0.05)  # EMA 0.5 towards its plan
+    measured = first.T_ref_ee.copy()
+    measured[0, :3, 3] = positions[0, 0]  # the left has arrived; the right still travels
+    second = controller.update(chunk, measured)
+    assert second.closed[0] and not second.closed[1]
