@@ -180,7 +180,7 @@ def test_the_scripted_oracle_waters_the_flowers_with_both_arms(oracle_trial):
     assert np.rad2deg(wf.VALVE_OPEN_RAD) < d["valve_deg"] and d["pull_m"] > 0.12
     log = read_log(oracle_trial.mcap)
     names = log["/ground_truth/joints"][0][1]["name"]
-    assert names == [wf.SWIVEL, wf.PULL, wf.HOSE_X, wf.HOSE_Y, wf.VALVE]
+    assert names == [wf.SWIVEL, *wf.HEAD_JOINTS, wf.VALVE]
 
 
 def test_failure_left_a_the_head_never_grasped(tmp_path):
@@ -196,6 +196,12 @@ def test_failure_left_c_the_nozzle_held_beside_the_pot(tmp_path):
     # The right waits for a nozzle over the pot, which never comes: the left's miss it is.
     trial = _trial(tmp_path, oracle={"pot_offset_m": (0.06, 0.0)}, max_s=15.0)
     assert trial.failure_mode == "left_not_above_pot"
+
+
+def test_failure_left_c_the_head_held_tilted(tmp_path):
+    trial = _trial(tmp_path, oracle={"head_tilt_deg": 30.0}, max_s=15.0)
+    assert trial.failure_mode == "left_not_above_pot"
+    assert trial.details["nozzle_tilt_deg"] > 20.0
 
 
 def test_failure_right_a_the_handle_never_grasped(tmp_path):

@@ -68,6 +68,9 @@ SWIVEL = "faucet_swivel"
 PULL = f"{HEAD}_pull"  # the head's pull-out slide: positive = pulled down, metres
 HOSE_X = f"{HEAD}_hose_x"  # the hose's slack along the spout's x and y
 HOSE_Y = f"{HEAD}_hose_y"
+TILT_X = f"{HEAD}_tilt_x"  # the head tilting on its hose, about the spout's x and y
+TILT_Y = f"{HEAD}_tilt_y"
+HEAD_JOINTS = (PULL, HOSE_X, HOSE_Y, TILT_X, TILT_Y)  # in declaration order, the pull first
 VALVE = f"{HANDLE}_valve"  # the handle's hinge: positive = the tip to the right
 FAUCET = "faucet_base"  # fixed: the wall plate and the valve's housing
 SINK = "sink"  # fixed: the counter around the basin, its floor and the backsplash
@@ -89,6 +92,7 @@ NOZZLE_RADIUS_M = 0.019
 NOZZLE_LOCAL = np.array([0.0, 0.0, -HEAD_HALF_LENGTH_M])
 PULL_RANGE_M = (0.0, 0.20)
 HOSE_RANGE_M = 0.17
+TILT_RANGE_RAD = np.deg2rad(60.0)
 LEVER_LENGTH_M = 0.09  # the pivot to the lever's tip
 LEVER_HALF_M = (0.007, 0.006)  # the lever's half width (x) and height (z)
 LEVER_PIVOT_HEIGHT_M = 0.17  # above the sink floor (7 cm above the counter)
@@ -203,6 +207,7 @@ def sample_layout(
     )
     x_axis, y_axis = tuple(R_spout[:, 0].tolist()), tuple(R_spout[:, 1].tolist())
     head_joint = {"body": HEAD, "object": HEAD, "kind": "slide"}
+    hose_end = centre + np.array([0.0, 0.0, HEAD_HALF_LENGTH_M])  # the head's top
     joints = [
         ArticulatedJoint(
             name=SWIVEL, kind="hinge", body=SPOUT, axis_world=(0.0, 0.0, 1.0),
@@ -223,6 +228,17 @@ def sample_layout(
         ArticulatedJoint(
             name=HOSE_Y, **head_joint, axis_world=y_axis, range=(-HOSE_RANGE_M, HOSE_RANGE_M),
             stiffness=8.0, damping=1.0,
+        ),
+        # The head tilts about the hose's end at its top; the hose's stiffness turns it back
+        # to pointing down once let go. A grasp sets its tilt (the check's 20 degrees).
+        *(
+            ArticulatedJoint(
+                name=name, **{**head_joint, "kind": "hinge"}, axis_world=axis,
+                anchor_world=tuple(hose_end.tolist()),
+                range=(-TILT_RANGE_RAD, TILT_RANGE_RAD), stiffness=0.2, damping=0.02,
+                armature=0.0005,
+            )
+            for name, axis in ((TILT_X, x_axis), (TILT_Y, y_axis))
         ),
         ArticulatedJoint(
             name=VALVE, kind="hinge", body=HANDLE, object=HANDLE, axis_world=(0.0, 0.0, 1.0),
@@ -333,7 +349,7 @@ def _add_faucet(spec: mujoco.MjSpec, layout: SceneLayout) -> None:
     obj = layout.object(HEAD)
     T_rel = np.linalg.inv(T_spout) @ obj.T
     head = spout.add_body(name=HEAD, pos=T_rel[:3, 3], quat=quat_wxyz(T_rel), gravcomp=1.0)
-    for name in (PULL, HOSE_X, HOSE_Y):  # in declaration order: the pull nearest the spout
+    for name in HEAD_JOINTS:  # in declaration order: the pull nearest the spout
         add_joint(head, layout.joint(name), obj.T)
     teal = add_texture(spec, HEAD, _texture(HEAD_RGB, seed + 1), 64, 2.0)
     grip = {"friction": [1.0, 0.01, 0.001], "condim": 4}
@@ -511,6 +527,7 @@ def script(
     left.move(back, R_head, 1.0, 0.15, 0.5)
     left.move(left.rest_pos, left.R_rest, hp.rest_opening, 0.35, 0.8)
 
+    # The hand moves the head on its hose's slides; it holds it pointing down (no tilt).
     head_drives = tuple(JointDrive(j, t_attach_left, t_detach_left) for j in (PULL, HOSE_X, HOSE_Y))
     second = SecondHand(left, HEAD, t_attach_left, t_detach_left, head_drives)
     drives = (JointDrive(VALVE, t_attach_right, t_detach_right),)
@@ -536,6 +553,7 @@ class OracleParams(BaseModel):
     approach_back_m: float = 0.07  # the pre-grasps, back along the fingers
     nozzle_height_m: float = 0.04  # D.2: 3-5 cm above the pot
     pot_offset_m: tuple[float, float] = (0.0, 0.0)  # a test's miss: the nozzle off the pot
+    head_tilt_deg: float = 0.0  # a test's miss: the head held tilted, rolled about the fingers
     pull_m: float | None = None  # a test's short pull: stop after this much (None: to height)
     lever_grasp_m: float = 0.072  # the fingertips from the lever's pivot
     lever_pitches_deg: tuple[float, ...] = (55.0, 45.0, 65.0, 35.0)
@@ -616,7 +634,11 @@ class SprayHeadOracle(_ArmOracle):
         xy = T0[:2, 3] if name == "pull" else pot[:2] + np.asarray(p.pot_offset_m)
         if p.pull_m is not None:
             xy = T0[:2, 3]
-        return make_T(T0[:3, :3], np.array([*xy, T0[2, 3] - drop]))
+        R = T0[:3, :3]
+        if name != "pull":  # rolled about the fingers, the pads hold the head as it turns
+            axis = np.array([*self._R[:2, 1], 0.0]) / np.linalg.norm(self._R[:2, 1])
+            R = Rotation.from_rotvec(np.deg2rad(p.head_tilt_deg) * axis).as_matrix() @ R
+        return make_T(R, np.array([*xy, T0[2, 3] - drop]))
 
     def _goal(self, name: str, T_world_ee: np.ndarray) -> np.ndarray:
         p = self.params
@@ -820,14 +842,14 @@ class WaterFlowersCheck:
     Decided at once: `left_head_slipped` (the head held, then lost before success),
     `right_valve_not_opened` when the right loses the handle before the valve opened, and
     `valve_opened_early` (the valve opened while the nozzle was not over the pot). At the time
-    limit, the first failure in the task's order: the head not grasped or not pulled down,
-    never over the pot, the handle not grasped, the valve not opened; a hold cut short is the
-    left's (off the pot at the end) or the right's (the valve closed again). Every verdict
-    records the pull, the valve's largest angle and the nozzle's last offsets."""
+    limit, the first failure in the task's order: the head not grasped or not pulled down, the
+    nozzle not over the pot at the end (the right waits for it), the handle not grasped, the
+    valve not open (or closed again) long enough. Every verdict records the pull, the valve's
+    largest angle and the nozzle's last offsets."""
 
     def __init__(self, params: WaterFlowersParams | None = None) -> None:
         self.params = params or WaterFlowersParams()
-        self.left_grasped = self.right_grasped = self.valve_opened = self.ever_over = False
+        self.left_grasped = self.right_grasped = self.valve_opened = False
         self.max_pull_m = self.max_valve_rad = 0.0
         self._lost = {"left": 0, "right": 0}
         self._since: float | None = None  # when the current over-the-pot, valve-open hold began
@@ -852,7 +874,6 @@ class WaterFlowersCheck:
         self.last = s
         self.max_valve_rad = max(self.max_valve_rad, s.valve_rad)
         over, opened = self.over_pot(s), s.valve_rad >= p.valve_open_rad
-        self.ever_over |= over
         if s.left_holding:
             self.left_grasped, self._lost["left"] = True, 0
             self.max_pull_m = max(self.max_pull_m, s.pull_m)
@@ -893,13 +914,11 @@ class WaterFlowersCheck:
         p = self.params
         if not self.left_grasped or self.max_pull_m < p.pulled_m:
             return self._verdict("left_head_not_pulled")
-        if not self.ever_over:
+        if not self.over_pot(self.last):  # the right may well be waiting for it
             return self._verdict("left_not_above_pot")
         if not self.right_grasped:
             return self._verdict("right_handle_not_grasped")
-        if not self.valve_opened or self.last.valve_rad < p.valve_open_rad:
-            return self._verdict("right_valve_not_opened")
-        return self._verdict("left_not_above_pot")
+        return self._verdict("right_valve_not_opened")
 
 
 TASK = SimTask(
