@@ -8,11 +8,14 @@ into it, so that the sink's floor (the table's top) lies `SINK_DEPTH_M` below th
 A backsplash rises behind the sink; on it the faucet: a fixed wall plate, a spout on a swivel
 (a hinge about the vertical, its angle sampled in +-15 degrees and held there by friction),
 and the spray head in the spout's socket. The head hangs on its hose: a slide pulls it down
-out of the socket against a return spring, and two horizontal slides with centring springs
-(the hose's slack) let the pulled head move over the pot. The valve handle is a lever on the
-backsplash right of the faucet, on a hinge about the vertical with detents at closed and open
-(sim_eval/articulation.py); the valve counts as open past `VALVE_OPEN_RAD`, the lever's tip
-3 cm to the right. The flower pot stands in the sink at one of D.2's three places.
+out of the socket against a return spring, two horizontal slides with centring springs (the
+hose's slack) let the pulled head move over the pot, and two hinges at its top let it tilt
+(springing back to pointing down). The hose's joints act in the socket too: nothing but their
+springs holds the head there sideways (its contacts with the spout, its parent, are filtered).
+The valve handle is a lever on the backsplash right of the faucet, on a hinge about the
+vertical with detents at closed and open (sim_eval/articulation.py); the valve counts as open
+past `VALVE_OPEN_RAD`, the lever's tip 3 cm to the right. The flower pot stands in the sink at
+one of D.2's three places.
 
 The articulated parts' joint positions are in the ground truth, the success check and the MCAP
 log, never the policy's inputs. Water is not drawn: the check does not depend on it.
