@@ -347,6 +347,22 @@ def test_bread_never_lifted_is_never_grasped():
     assert _run(ServeBreadCheck(), snaps).failure_mode == "never_grasped"
 
 
+def test_bread_tipped_up_on_the_table_is_not_grasped_and_the_trial_goes_on():
+    # A trained policy's open fingers tipped the croissant 2-2.6 cm up on one end while
+    # reaching for it, and closed on it tipped; counted as a grasp, the trial ended 0.5 s after
+    # it fell back, as off_plate or dropped_in_transport.
+    tipped = [_snap(0.1 * i, grip=True, lift=0.026, speed=0.05) for i in range(3)]
+    tipped += [_snap(0.3 + 0.1 * i, grip=True, lift=0.02, closed=True) for i in range(2)]
+    resting = [_snap(0.5 + 0.1 * i) for i in range(10)]
+    check = ServeBreadCheck()
+    assert all(check.update(s) is None for s in tipped + resting)
+    assert check.finish().failure_mode == "never_grasped"
+    regrasped = _grasp_and_lift(1.5) + [
+        _snap(2.0 + 0.1 * i, plate=True, table=False) for i in range(8)
+    ]
+    assert _run(check, regrasped).success
+
+
 def test_bread_leaving_a_closed_gripper_is_dropped_in_transport():
     snaps = _grasp_and_lift()
     snaps += [_snap(0.5 + 0.1 * i, table=True, closed=True) for i in range(10)]

@@ -480,7 +480,11 @@ class ServeBreadCheck:
         """An outcome once the episode is decided, else None (tests call it with snapshots)."""
         p = self.params
         self.last_time_s = s.time_s
-        if s.bread_in_gripper and s.bread_lift_m > p.lift_m:
+        # Lifted in a closed gripper and clear of the table: fingers that tip the bread up on
+        # one end while reaching for it (or close on it tipped) have not grasped it, and the
+        # trial goes on.
+        lifted = s.bread_lift_m > p.lift_m and not s.bread_on_table
+        if s.bread_in_gripper and s.gripper_closed and lifted:
             self.ever_grasped = self.carrying = True
             self._lost_cycles = 0
         elif self.carrying and not s.bread_in_gripper:
