@@ -80,7 +80,7 @@ class Appearance(BaseModel):
         alike = sum(item.lookalike is not None for item in self.clutter)
         light, camera = self.lighting, self.camera
         return (
-            f"{self.preset}: {self.table.material} table{near}, {len(self.clutter)} items "
+            f"{self.preset}: {self.table.material} table{near}, clutter {len(self.clutter)} "
             f"({alike} look-alike), light x{light.intensity:.2f} "
             f"{light.colour_temperature_k:.0f} K, shutter {camera.exposure_ms:.0f} ms"
         )
