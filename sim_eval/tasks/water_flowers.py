@@ -557,7 +557,6 @@ class OracleParams(BaseModel):
     nozzle_height_m: float = 0.04  # D.2: 3-5 cm above the pot
     pot_offset_m: tuple[float, float] = (0.0, 0.0)  # a test's miss: the nozzle off the pot
     head_tilt_deg: float = 0.0  # a test's miss: the head held tilted, rolled about the fingers
-    pull_m: float | None = None  # a test's short pull: stop after this much (None: to height)
     lever_grasp_m: float = 0.072  # the fingertips from the lever's pivot
     lever_pitches_deg: tuple[float, ...] = (55.0, 45.0, 65.0, 35.0)
     flick_rad: float = 0.52  # past the open detent (0.5 rad), short of the stop
@@ -629,19 +628,14 @@ class SprayHeadOracle(_ArmOracle):
     def _head_goal(self, name: str) -> np.ndarray:
         """Where the head should be at the end of the pull or the carry."""
         p, T0 = self.params, self._T_head_grasped
-        rim = _nozzle_target(self.env.robot.layout, p.nozzle_height_m)
-        pot = self.env.object_poses_world()[POT][:3, 3]
-        drop = T0[:3, 3][2] - (rim[2] - NOZZLE_LOCAL[2])
-        if p.pull_m is not None:
-            drop = min(drop, p.pull_m)
-        xy = T0[:2, 3] if name == "pull" else pot[:2] + np.asarray(p.pot_offset_m)
-        if p.pull_m is not None:
-            xy = T0[:2, 3]
+        T_pot = self.env.object_poses_world()[POT]
+        nozzle = T_pot[:3, :3] @ [0.0, 0.0, POT_HEIGHT_M / 2 + p.nozzle_height_m] + T_pot[:3, 3]
+        xy = T0[:2, 3] if name == "pull" else nozzle[:2] + np.asarray(p.pot_offset_m)
         R = T0[:3, :3]
         if name != "pull":  # rolled about the fingers, the pads hold the head as it turns
             axis = np.array([*self._R[:2, 1], 0.0]) / np.linalg.norm(self._R[:2, 1])
             R = Rotation.from_rotvec(np.deg2rad(p.head_tilt_deg) * axis).as_matrix() @ R
-        return make_T(R, np.array([*xy, T0[2, 3] - drop]))
+        return make_T(R, np.array([*xy, nozzle[2] - NOZZLE_LOCAL[2]]))
 
     def _goal(self, name: str, T_world_ee: np.ndarray) -> np.ndarray:
         p = self.params
