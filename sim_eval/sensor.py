@@ -1,10 +1,10 @@
 """What the head camera's sensor does to a rendered frame: exposure, motion blur, vignetting, noise.
 
-The renderer draws an ideal image; a real Aria RGB frame is darker at its rim (the device's own
-vignetting, measured by Meta: `assets/aria_gen1_rgb_vignetting.png`), smeared along the head's
-motion during the shutter time, brightened or darkened by auto exposure as the view changes,
-and noisy. `SensorEffects` applies these to the stored (rotated fisheye) frames in linear light,
-deterministically from the episode: frame k's noise comes from its own seed.
+The renderer draws an ideal image; a real Aria RGB frame is darker at its rim (the device's
+vignetting: projectaria_tools' mask, `assets/aria_gen1_rgb_vignetting.png`), smeared along the
+head's motion during the shutter time, brightened or darkened by auto exposure as the view
+changes, and noisy. `SensorEffects` applies these to the stored (rotated fisheye) frames in
+linear light, deterministically from the episode: frame k's noise comes from its own seed.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from projectaria_tools.core import calibration
 from pydantic import BaseModel, Field
 
 from schemas.geometry import invert_T, transform_points
@@ -74,7 +75,9 @@ def blur_kernel(motion_px: np.ndarray) -> np.ndarray | None:
 
 
 def head_motion_px(
-    camera, T_world_rgb_open: np.ndarray, T_world_rgb_close: np.ndarray
+    camera: calibration.CameraCalibration,
+    T_world_rgb_open: np.ndarray,
+    T_world_rgb_close: np.ndarray,
 ) -> np.ndarray:
     """(N, 2) the stored image's displacement (u, v) during each frame's shutter: a point
     `BLUR_DEPTH_M` ahead of the optical axis mid-exposure, seen from the opening and closing
@@ -107,19 +110,18 @@ class SensorEffects:
 
     def __init__(
         self, effects: CameraEffects, gains: np.ndarray, motion_px: np.ndarray, width: int
-    ):
+    ) -> None:
         self.effects = effects
         self.gains = gains  # (N,) from `exposure_gains`
         self.motion_px = motion_px  # (N, 2) from `head_motion_px`
-        self.vignette = (1.0 - effects.vignetting * (1.0 - vignetting_mask(width))).astype(
-            np.float32
-        )
+        mask = vignetting_mask(width)
+        self.vignette = (1.0 - effects.vignetting * (1.0 - mask)).astype(np.float32)  # (W, W)
 
     def __call__(self, k: int, image: np.ndarray) -> np.ndarray:
         """Frame k (H, W, 3) uint8 as the sensor records it: blur, then exposure and
         vignetting, then noise (shot noise grows with the signal), in linear light. OpenCV's
-        own generator draws the noise (four times faster than NumPy's here), seeded per frame
-        in the calling thread."""
+        generator draws the noise (faster than NumPy's on a whole frame), seeded per frame in
+        the calling thread."""
         linear = cv2.LUT(image, _TO_LINEAR)
         kernel = blur_kernel(self.motion_px[k])
         if kernel is not None:
@@ -127,7 +129,9 @@ class SensorEffects:
         linear = cv2.multiply(linear, cv2.merge([self.vignette * float(self.gains[k])] * 3))
         sigma = cv2.sqrt(linear * self.effects.shot_noise + self.effects.read_noise**2)
         noise = np.empty_like(linear)
-        cv2.setRNGSeed(int(np.random.SeedSequence([self.effects.seed, k]).generate_state(1)[0] >> 1))
+        cv2.setRNGSeed(
+            int(np.random.SeedSequence([self.effects.seed, k]).generate_state(1)[0] >> 1)
+        )
         cv2.randn(noise, 0.0, 1.0)
         linear = cv2.max(cv2.add(linear, cv2.multiply(sigma, noise)), 0.0)
         return cv2.convertScaleAbs(cv2.pow(linear, 1.0 / GAMMA), alpha=255.0)

@@ -53,8 +53,9 @@ SHORT = SynthParams(
     ),
 )
 # sha256 of every file of `generate_uploads("serve_bread", 1, 3, ..., params=SHORT)`, written by
-# the generator at b218e8d, before appearance presets existed (pinned libraries of
-# requirements.lock, Mesa llvmpipe; a change of renderer or encoder changes rgb.mp4 only).
+# the generator at b218e8d, before appearance presets existed, with requirements.lock's
+# libraries and Debian's Mesa llvmpipe. Another Mesa, libx264 or pyarrow can change rgb.mp4 or
+# frames.parquet by itself: then regenerate these at b218e8d on that machine.
 NOMINAL_BEFORE_PRESETS = {
     "device_calibration.json": "a596bd711ed6636425eade10df615de92da4660be828cc96a7c5c01eec9c72a2",
     "ground_truth/frames.parquet": (
@@ -189,7 +190,7 @@ def test_table_materials_have_their_own_texture_statistics() -> None:
     assert spectrum.argmax() in (threads - 1, threads, threads + 1)
 
 
-def test_kitchen_tables_take_the_objects_hues_and_nominal_never() -> None:
+def test_kitchen_tables_take_the_objects_hues() -> None:
     draws = _draws("kitchen", 120)
     near = [look.table for _, look in draws if look.table.near_hint_of is not None]
     assert {look.table.material for _, look in draws} == {"wood", "stone", "laminate"}
