@@ -1,0 +1,136 @@
+"""Preprocessing with two hands (issue 31 item 4): on Water Flowers both hands are retargeted
+and unmasked, each latches its own part, the tokens relate each hand to each object, and the
+policy image masks both arms and draws both grippers."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from schemas.constants import (
+    HAND_ACTION_DIM,
+    LEFT,
+    PALM_CENTER,
+    RIGHT,
+    TOKEN_E_T_LH,
+    TOKEN_E_T_RH,
+)
+from schemas.geometry import invert_T, transform_points
+from schemas.task_specs import WATER_FLOWERS
+from sim_eval.tasks import get_task
+from sim_eval.tasks import water_flowers as wf
+from tasks.dataset import used_hands
+from tasks.latching import latch_objects
+from tasks.retarget import gripper_pose_from_keypoints, retarget_hands
+from tests.fixtures.synthetic import stage_keys
+
+TASK = get_task("water_flowers")
+NAMES = [o.name for o in WATER_FLOWERS.objects]
+
+
+def _clean_latch(seed: int):
+    """A scripted demonstration's true hands retargeted (no tracking noise) and latched from the
+    true object poses: the latching rule alone, neither the tracker nor the sweep."""
+    layout = TASK.sample_layout(np.random.default_rng(seed), None)
+    demo = TASK.script(layout, np.random.default_rng(seed + 1), None)
+    t = np.arange(0.0, demo.duration_s, 1 / 30)
+    landmarks = np.stack([demo.left.hand(t)[0], demo.hand(t)[0]], axis=1)  # (N, 2, 21, 3)
+    gripper = retarget_hands(landmarks, np.ones((len(t), 2)), np.ones((len(t), 2), bool))
+    valid = used_hands(gripper.valid, WATER_FLOWERS)
+    poses = demo.object_poses(t)
+    latched = latch_objects(
+        gripper.T_world_ee,
+        gripper.grasp_closed & valid,
+        valid,
+        np.stack([poses[n][0] for n in NAMES]),
+        hinged=WATER_FLOWERS.hinged_indices,
+    )
+    return demo, t, latched, poses
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_each_hand_latches_its_own_part(seed):
+    demo, t, latched, _ = _clean_latch(seed)
+    head, handle, pot = (NAMES.index(n) for n in (wf.HEAD, wf.HANDLE, wf.POT))
+    left, right = demo.left.grasped(t), demo.grasped(t)
+    assert (latched.holder[left, head] == LEFT).all()  # the left holds the head throughout
+    assert (latched.holder[right, handle] == RIGHT).all()  # the right the valve handle
+    assert (latched.holder[:, pot] == -1).all()
+    assert not (latched.holder == RIGHT)[:, head].any()
+    assert not (latched.holder == LEFT)[:, handle].any()
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="issue 31 item 4, open: the hand's pre-shaped approach on the 2.8 cm head (a 4.1-4.4"
+    " cm tip distance) reads as closed 0.7-1.1 s before the grasp, and the rigid latch drags the"
+    " head 3.5-5.4 cm with it (docs/results.md, Water Flowers preprocessing)",
+)
+def test_the_latched_head_stays_within_1_cm_of_its_true_pose_during_the_pull():
+    demo, t, latched, poses = _clean_latch(0)
+    pull = demo.left.grasped(t)
+    head = NAMES.index(wf.HEAD)
+    err = np.linalg.norm(
+        latched.T_ref_objects[pull, head, :3, 3] - poses[wf.HEAD][pull, :3, 3], axis=1
+    )
+    assert err.max() <= 0.01
+
+
+@pytest.mark.slow
+def test_a_water_flowers_recording_relates_both_hands_to_every_object_and_draws_both(
+    tmp_path, monkeypatch
+):
+    """A whole synthetic recording through the stages: both hands retargeted within issue 4's
+    median, both action blocks unmasked, each object token's left- and right-hand blocks
+    filled, and in a frame with both hands in view the mask covers both palms and both
+    grippers are drawn."""
+    from sim_eval.ground_truth import read_ground_truth
+    from sim_eval.synth import SynthParams, generate_uploads
+    from tasks import pipeline
+    from tasks.visual import VisualParams, episode_visual_frames
+
+    monkeypatch.setenv("HUMANEGO_DATA_DIR", str(tmp_path / "data"))
+    # Seed 100's first episode: one the objects stage localises (not every one is, yet).
+    (upload,) = generate_uploads("water_flowers", 1, 100, tmp_path / "in", workers=1,
+                                 params=SynthParams())  # fmt: skip
+    keys = stage_keys(upload, WATER_FLOWERS)
+    gt = read_ground_truth(upload)
+    decoded = pipeline.load_decoded(keys["decode"])
+    gripper = pipeline.load_retarget(keys["retarget"])
+    (rows,) = pipeline.load_rows(keys["rows"])
+    frames = np.arange(rows.first_frame, rows.last_frame + 1)
+    assert rows.hand_valid.mean(axis=0).min() > 0.95
+    for h, side in ((LEFT, "left"), (RIGHT, "right")):
+        valid = rows.hand_valid[:, h]
+        true = gripper_pose_from_keypoints(gt.array(f"{side}_landmarks_world")[frames][valid])
+        est = gripper.T_world_ee[frames[valid], h]
+        assert np.median(np.linalg.norm(est[:, :3, 3] - true[:, :3, 3], axis=1)) <= 0.005
+        block = slice(h * HAND_ACTION_DIM, (h + 1) * HAND_ACTION_DIM)
+        assert (rows.action_mask[:, block] == valid[:, None]).all()
+    both = rows.hand_valid.all(axis=1)
+    assert rows.ict_mask[both, :5].all()  # two hands, three objects
+    for block in (TOKEN_E_T_LH, TOKEN_E_T_RH):
+        assert (np.abs(rows.ict[both, 2:5, block]).sum(axis=-1) > 0).all()
+
+    # A frame in the left's grasp with both palms in view: masked, and both grippers drawn.
+    arrays, K = decoded.arrays, decoded.camera.K
+    g0 = gt.scene["grasp_ns"][0]  # the right's grasp: the left holds the head meanwhile
+    k = int(np.flatnonzero((arrays.timestamps_ns[frames] >= g0) & both)[0])
+    n = frames[k]
+    T_cam_world = invert_T(arrays.T_world_camera[n])
+    palms = transform_points(T_cam_world, arrays.landmarks_world[n, :, PALM_CENTER])
+    ee = transform_points(T_cam_world, (rows.T_world_ref @ rows.T_ref_ee[k])[:, :3, 3])
+    sweep = pipeline.load_objects(keys["objects"]).sweep_frames
+    frame = next(
+        itertools.islice(episode_visual_frames(decoded, rows, sweep, VisualParams()), k, None)
+    )
+    height, width = frame.mask.shape
+    for p_palm, p_ee in zip(palms, ee, strict=True):
+        u, v = (K[:2, :2] @ (p_palm[:2] / p_palm[2]) + K[:2, 2]).round().astype(int)
+        assert 0 <= u < width and 0 <= v < height and frame.mask[v, u]
+        u, v = (K[:2, :2] @ (p_ee[:2] / p_ee[2]) + K[:2, 2]).round().astype(int)
+        window = (slice(max(v - 6, 0), v + 7), slice(max(u - 6, 0), u + 7))
+        drawn = np.abs(frame.rendered[window].astype(int) - frame.inpainted[window]).max()
+        assert drawn > 40  # the virtual gripper at the retargeted pinch
