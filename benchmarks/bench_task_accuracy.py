@@ -79,6 +79,7 @@ def _held_parts(spec, scene, gt, true, retarget, sweep, first, kept) -> dict[str
             RowParams().latch,
             spec.pushed_indices,
             hinged=spec.hinged_indices,
+            slid=spec.slid_indices,
         )
         for k, T0 in starts.items()
     }

@@ -15,7 +15,7 @@ the folders `declare_task_folders` names (storage/settings.py names the data dir
     name = "cup"
     prompt = "red cup"
     appearance = { hsv_low = [0, 120, 80], hsv_high = [8, 255, 255] }
-    joint = "hinge"           # optional: a part that turns about an axis (tasks/latching.py)
+    joint = "hinge"           # optional: "hinge" or "slide", how it moves (tasks/latching.py)
 """
 
 from __future__ import annotations
@@ -63,7 +63,7 @@ class ObjectSpec(BaseModel):
     # An articulated part's kind of joint (DESIGN.md 4.3): once latched it follows the hand
     # within the joint's constraint (tasks/latching.py). Only the kind: its axis, radius and
     # range are the scene's, which the policy does not know; latching estimates the axis.
-    joint: Literal["hinge"] | None = None
+    joint: Literal["hinge", "slide"] | None = None
 
     @model_serializer(mode="wrap")
     def _unjointed_as_before(self, handler: SerializerFunctionWrapHandler) -> dict:
@@ -121,6 +121,11 @@ class TaskSpec(BaseModel):
     def hinged_indices(self) -> list[int]:
         """Indices into `objects` of the parts on a hinge (what latching takes)."""
         return [i for i, o in enumerate(self.objects) if o.joint == "hinge"]
+
+    @property
+    def slid_indices(self) -> list[int]:
+        """Indices into `objects` of the parts on a slide (what latching takes)."""
+        return [i for i, o in enumerate(self.objects) if o.joint == "slide"]
 
     @model_serializer(mode="wrap")
     def _single_step_as_before(self, handler: SerializerFunctionWrapHandler) -> dict:
@@ -238,7 +243,7 @@ ADJUST_TABLE = TaskSpec(
 # Appendix D.2, Water Flowers (issue 31): both arms. The left pulls the spray head out of the
 # faucet and holds it over the flower pot, then the right flicks the valve handle open: the
 # active anchor moves from the spray head to the handle. The handle is a part on a hinge; the
-# spray head hangs on its hose (slides), which latching treats as a rigid grasp for now.
+# spray head hangs on its hose (slides): latching translates it with the hand, unturned.
 WATER_FLOWERS = TaskSpec(
     name="water_flowers",
     description=(
@@ -254,6 +259,7 @@ WATER_FLOWERS = TaskSpec(
                 hsv_low=(84, 150, 90), hsv_high=(100, 255, 255), min_area_frac=0.0003
             ),
             elongated=True,
+            joint="slide",  # pulled down out of the socket, carried on the hose's slack
         ),
         ObjectSpec(
             name="valve_handle",

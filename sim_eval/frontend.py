@@ -211,8 +211,9 @@ class RobotFrontend:
         up = self.T_world_cam[2, :3]  # world z in the camera frame (REF)
         spec = self.task_spec
         self.latch = Latch(
-            T_ref_objects, self.params.latch, spec.pushed_indices, up, spec.hinged_indices
-        )
+            T_ref_objects, self.params.latch, spec.pushed_indices, up, spec.hinged_indices,
+            spec.slid_indices,
+        )  # fmt: skip
         self.active_anchor = ActiveAnchor(self.task_spec, self.params.anchor)
         self.T_ref_objects = T_ref_objects
         movable = np.logical_or.reduce([o.mask for o in self.objects]) | arm_mask

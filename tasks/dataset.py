@@ -119,6 +119,7 @@ def latch_recording(
         params.latch,
         task_spec.pushed_indices,
         hinged=task_spec.hinged_indices,
+        slid=task_spec.slid_indices,
     )
     poses = np.broadcast_to(T_world_objects, (n, *T_world_objects.shape)).copy()
     poses[first_frame:] = latched.T_ref_objects

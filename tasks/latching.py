@@ -10,6 +10,15 @@ Rule details (ours where the paper is silent):
   At onset the hand takes the nearest object (gripper position to object position, the anchor
   included) within `radius_m` that the other hand does not hold; no object is near: nothing
   latched until the next onset. Closing far from objects and sweeping into one latches nothing.
+- Rest (issue 31 item 4): the part taken at the onset is attached (its offset to the gripper
+  fixed, a hinge grasp begun) at the first update, from the onset on, at which the pinch has
+  moved at most `rest_step_m` since the update before, or has moved more than that away from
+  the part (carrying it off without a pause); until then it stays where it is. A
+  hand pre-shaped for a thin part (a 4 cm pinch around a 2.8 cm spray head) reads as closed
+  3-6 cm before it reaches the part, still moving in; attached there, the part rode the rest
+  of the approach. A hand that closes at rest on the part, as on a croissant, or a gripper the
+  controller's close gate closes where it stopped, is attached at the onset as before. The
+  threshold is per update: 3 cm/s at 30 frames a second, 1 cm/s in a 10 Hz control loop.
 - Release: the hand opens or is lost (not valid); the object keeps its last pose.
 - Both hands reaching onset in the same frame: the left hand (index 0) chooses first.
 - Push (issue 30 item 4): an object the task declares pushed (`TaskSpec.pushed_objects`) that
@@ -40,6 +49,12 @@ Rule details (ours where the paper is silent):
   onset, the turn made so far at the switch to the circle, each refit's change) is absorbed
   as it arises and fades by 1/e per `hinge_settle_m` of the pinch's travel. Each grasp fits
   afresh.
+- Slide (issue 31 item 4): a part the task declares slid (`ObjectSpec.joint == "slide"`, the
+  spray head pulled down on its slide and carried on its hose's slack) translates with the
+  pinch and keeps its orientation, `p_obj(t) = p_obj(ta) + p_ee(t) - p_ee(ta)` from the
+  attach ta: the joint does not turn it, and the gripper frame, which turns 13-25 degrees as
+  the fingers close (the frame is the wrist and the two finger bases), would turn its offset
+  from the pinch with it.
 All poses are in one frame of the caller's choice (world, REF or the robot base), with `up`
 given in it for the push rule; the rule is equivariant under any rigid change of that frame.
 """
@@ -56,7 +71,7 @@ from scipy.spatial.transform import Rotation
 from schemas.errors import StageError
 from schemas.geometry import invert_T
 
-LATCHING_VERSION = "3"
+LATCHING_VERSION = "4"
 NO_HOLDER = -1
 
 
@@ -79,6 +94,10 @@ class LatchParams(BaseModel, frozen=True):
     # does not outweigh the turn.
     hinge_spacing_m: float = Field(0.003, gt=0)
     hinge_settle_m: float = Field(0.05, gt=0)  # offsets fade by 1/e per this much travel
+    # The rest rule (issue 31 item 4, ours): a held part is attached at the first update at
+    # which the pinch has moved at most this since the last (a hand still reaching moves more),
+    # or this much further away from the part.
+    rest_step_m: float = Field(0.001, ge=0)
 
 
 @dataclass(frozen=True)
@@ -215,10 +234,11 @@ class Latch:
         pushed: Sequence[int] = (),
         up: Sequence[float] = (0.0, 0.0, 1.0),
         hinged: Sequence[int] = (),
+        slid: Sequence[int] = (),
     ):
         """`pushed`: indices of the objects the push rule moves; `up`: the direction opposite
         gravity in the caller's frame (pushes slide perpendicular to it); `hinged`: indices of
-        the parts the hinge rule turns."""
+        the parts the hinge rule turns; `slid`: of the parts the slide rule translates."""
         T0 = np.asarray(T_ref_objects_initial, dtype=np.float64)
         if T0.ndim != 3 or T0.shape[1:] != (4, 4) or not np.all(np.isfinite(T0)):
             raise StageError(f"latching: initial object poses {T0.shape}, expected finite (M,4,4)")
@@ -234,6 +254,9 @@ class Latch:
         self._last_ee: list[np.ndarray | None] = [None, None]
         self.hinged = tuple(hinged)
         self._hinge: list[_HingeGrasp | None] = [None, None]
+        self.slid = tuple(slid)
+        self._attached = [False, False]  # the held part follows the hand (the rest rule)
+        self._prev_ee: list[np.ndarray | None] = [None, None]  # each pinch at the last update
         self._radius = np.full(len(T0), self.params.radius_m)  # (M,) onset search radii
         self._radius[list(self.hinged)] = self.params.hinge_radius_m
 
@@ -287,13 +310,31 @@ class Latch:
                 if obj != NO_HOLDER:
                     self._held[h] = obj
                     self.holder[obj] = h
-                    self._T_ee_obj[h] = invert_T(T_ref_ee[h]) @ self.T_ref_objects[obj]
-                    if obj in self.hinged:
-                        self._hinge[h] = _HingeGrasp(self.T_ref_objects[obj], p_ee, self.params)
+                    self._attached[h] = False
+            held = self._held[h]
+            if held != NO_HOLDER and not self._attached[h]:
+                # Attached once the pinch is at rest (the module docstring's rest rule).
+                prev, p_obj = self._prev_ee[h], self.T_ref_objects[held, :3, 3]
+                step = self.params.rest_step_m
+                if (
+                    prev is None
+                    or np.linalg.norm(p_ee - prev) <= step  # at rest
+                    or np.linalg.norm(p_ee - p_obj) - np.linalg.norm(prev - p_obj) > step  # away
+                ):
+                    self._attached[h] = True
+                    self._T_ee_obj[h] = invert_T(T_ref_ee[h]) @ self.T_ref_objects[held]
+                    if held in self.slid:  # the part's pose less the pinch, unturned
+                        self._T_ee_obj[h] = self.T_ref_objects[held].copy()
+                        self._T_ee_obj[h][:3, 3] -= p_ee
+                    if held in self.hinged:
+                        self._hinge[h] = _HingeGrasp(self.T_ref_objects[held], p_ee, self.params)
             if self._hinge[h] is not None:
-                self.T_ref_objects[self._held[h]] = self._hinge[h].update(p_ee)
-            elif self._held[h] != NO_HOLDER:
-                self.T_ref_objects[self._held[h]] = T_ref_ee[h] @ self._T_ee_obj[h]
+                self.T_ref_objects[held] = self._hinge[h].update(p_ee)
+            elif held != NO_HOLDER and self._attached[h] and held in self.slid:
+                self.T_ref_objects[held, :3, 3] = p_ee + self._T_ee_obj[h][:3, 3]
+            elif held != NO_HOLDER and self._attached[h]:
+                self.T_ref_objects[held] = T_ref_ee[h] @ self._T_ee_obj[h]
+            self._prev_ee[h] = p_ee.copy() if valid[h] else None
             if self.pushed and valid[h] and self._held[h] == NO_HOLDER:
                 self._push(h, p_ee)
             elif self.pushed:
@@ -311,6 +352,7 @@ def latch_objects(
     pushed: Sequence[int] = (),
     up: Sequence[float] = (0.0, 0.0, 1.0),
     hinged: Sequence[int] = (),
+    slid: Sequence[int] = (),
 ) -> LatchResult:
     """Latching over an episode: (N, 2, 4, 4) grippers, (N, 2) closed / valid, (M, 4, 4) objects."""
     T_ref_ee = np.asarray(T_ref_ee, dtype=np.float64)
@@ -320,7 +362,7 @@ def latch_objects(
             f"latching: T_ref_ee {T_ref_ee.shape} and closed {np.shape(closed)},"
             f" expected (N, 2, 4, 4) and (N, 2)"
         )
-    latch = Latch(T_ref_objects_initial, params, pushed, up, hinged)
+    latch = Latch(T_ref_objects_initial, params, pushed, up, hinged, slid)
     T_objects = np.empty((n, *latch.T_ref_objects.shape))
     holder = np.empty((n, len(latch.holder)), dtype=np.int8)
     for t in range(n):

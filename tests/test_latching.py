@@ -51,9 +51,14 @@ def test_nothing_latches_beyond_the_radius_nor_when_sweeping_into_an_object_clos
     np.testing.assert_allclose(result.T_ref_objects[-1, 0], objects[0])
 
 
+def _resting_at(T: np.ndarray, t0: int) -> np.ndarray:
+    """The hand's path with a one-frame rest at t0 (the rest rule attaches there)."""
+    return np.concatenate([T[:t0], T[t0 - 1 : t0], T[t0:-1]])
+
+
 def test_transport_follows_the_paper_formula_and_release_leaves_the_object_in_place():
     n, t0, t1 = 80, 10, 60
-    T_r = _moving_hand(n)
+    T_r = _resting_at(_moving_hand(n), t0)
     objects = np.stack([make_T(np.eye(3), T_r[t0, :3, 3] + [0.02, 0.01, -0.01]), _object(1, 1)])
     closed = np.zeros((n, 2), bool)
     closed[t0:t1, 1] = True
@@ -69,7 +74,7 @@ def test_transport_follows_the_paper_formula_and_release_leaves_the_object_in_pl
 def test_latched_object_error_stays_within_a_centimetre_of_its_onset_error():
     rng = np.random.default_rng(3)
     n, t0, t1 = 150, 20, 130
-    T_true = _moving_hand(n, seed=3)
+    T_true = _resting_at(_moving_hand(n, seed=3), t0)
     grip_offset = make_T(Rotation.from_rotvec([0.2, -0.1, 0.3]).as_matrix(), np.array([0, 0, 0.02]))
     obj_true = T_true @ invert_T(T_true[t0]) @ (T_true[t0] @ grip_offset)  # rigid while pinched
     # Estimated gripper: 2 mm position and 1 degree rotation noise; object estimate off by 1.5 cm.

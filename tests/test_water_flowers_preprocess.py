@@ -8,6 +8,7 @@ import itertools
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from schemas.constants import (
     HAND_ACTION_DIM,
@@ -17,7 +18,7 @@ from schemas.constants import (
     TOKEN_E_T_LH,
     TOKEN_E_T_RH,
 )
-from schemas.geometry import invert_T, transform_points
+from schemas.geometry import invert_T, make_T, rotation_angle, transform_points
 from schemas.task_specs import WATER_FLOWERS
 from sim_eval.tasks import get_task
 from sim_eval.tasks import water_flowers as wf
@@ -46,6 +47,7 @@ def _clean_latch(seed: int):
         valid,
         np.stack([poses[n][0] for n in NAMES]),
         hinged=WATER_FLOWERS.hinged_indices,
+        slid=WATER_FLOWERS.slid_indices,
     )
     return demo, t, latched, poses
 
@@ -62,20 +64,42 @@ def test_each_hand_latches_its_own_part(seed):
     assert not (latched.holder == LEFT)[:, handle].any()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="issue 31 item 4, open: the hand's pre-shaped approach on the 2.8 cm head (a 4.1-4.4"
-    " cm tip distance) reads as closed 0.7-1.1 s before the grasp, and the rigid latch drags the"
-    " head 3.5-5.4 cm with it (docs/results.md, Water Flowers preprocessing)",
-)
-def test_the_latched_head_stays_within_1_cm_of_its_true_pose_during_the_pull():
-    demo, t, latched, poses = _clean_latch(0)
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_latched_head_stays_within_1_cm_of_its_true_pose_during_the_pull(seed):
+    """The hand's pre-shaped approach reads as closed 0.7-1.1 s before the grasp: the rest rule
+    attaches the head where the pinch comes to rest, the slide rule keeps it unturned."""
+    demo, t, latched, poses = _clean_latch(seed)
     pull = demo.left.grasped(t)
     head = NAMES.index(wf.HEAD)
     err = np.linalg.norm(
         latched.T_ref_objects[pull, head, :3, 3] - poses[wf.HEAD][pull, :3, 3], axis=1
     )
     assert err.max() <= 0.01
+    pulled = np.linalg.norm(poses[wf.HEAD][pull, :3, 3] - poses[wf.HEAD][0, :3, 3], axis=1)
+    assert pulled.max() > 0.1  # it was pulled down and over the pot
+    turned = rotation_angle(latched.T_ref_objects[pull, head, :3, :3], poses[wf.HEAD][0, :3, :3])
+    assert turned.max() < 1e-9
+
+
+def test_a_part_waits_for_the_pinch_to_rest_and_a_slid_part_does_not_turn():
+    """A gripper that closes 5 cm short of a part while still moving towards it takes the part
+    where it stops; on a slide the part then follows its translation only."""
+    n = 40
+    p = np.zeros((n, 3))
+    p[:20, 0] = np.linspace(-0.05, 0.0, 20)  # closing while still reaching, then at rest
+    p[25:, 2] = np.linspace(0.0, -0.1, 15)  # then pulling down
+    turn = Rotation.from_rotvec(np.outer(np.linspace(0, 0.4, n), [0, 1, 0])).as_matrix()
+    T_ee = np.stack([np.tile(np.eye(4), (n, 1, 1)), make_T(turn, p)], axis=1)
+    T_ee[:, 0, :3, 3] = 5.0  # the left hand far away
+    closed = np.stack([np.zeros(n, bool), np.arange(n) >= 1], axis=1)  # closes at frame 1
+    part = make_T(np.eye(3), np.array([0.005, 0.0, 0.0]))[None]
+    for slid, turned in (((), True), ((0,), False)):
+        out = latch_objects(T_ee, closed, np.ones((n, 2), bool), part, slid=slid)
+        assert (out.holder[1:, 0] == RIGHT).all()  # held from the onset
+        np.testing.assert_allclose(out.T_ref_objects[:20, 0], part[0][None].repeat(20, 0))
+        np.testing.assert_allclose(out.T_ref_objects[-1, 0, :3, 3], [0.005, 0.0, -0.1], atol=0.002)
+        angle = rotation_angle(out.T_ref_objects[-1, 0, :3, :3], np.eye(3))
+        assert (angle > 0.1) == turned
 
 
 @pytest.mark.slow
@@ -117,7 +141,8 @@ def test_a_water_flowers_recording_relates_both_hands_to_every_object_and_draws_
     # A frame in the left's grasp with both palms in view: masked, and both grippers drawn.
     arrays, K = decoded.arrays, decoded.camera.K
     g0 = gt.scene["grasp_ns"][0]  # the right's grasp: the left holds the head meanwhile
-    k = int(np.flatnonzero((arrays.timestamps_ns[frames] >= g0) & both)[0])
+    tracked = arrays.valid[frames].all(axis=1)
+    k = int(np.flatnonzero((arrays.timestamps_ns[frames] >= g0) & both & tracked)[0])
     n = frames[k]
     T_cam_world = invert_T(arrays.T_world_camera[n])
     palms = transform_points(T_cam_world, arrays.landmarks_world[n, :, PALM_CENTER])
