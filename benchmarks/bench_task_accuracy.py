@@ -178,6 +178,14 @@ def score(upload: Path, task: str) -> dict[str, object]:
         h: grasp_from_landmarks(lm_true[h], rp.d_min_m, rp.d_max_m) < rp.closed_below for h in arms
     }
     pushes = {name: (a, b) for name, a, b in scene.get("push_ns", [])}
+    sequence = [names.index(a) for a in spec.anchor_sequence]
+    grasped_at = {}  # part index -> the script's grasp onset (ns), the part nearest the pinch
+    for side, key in (("left", "left_grasp_ns"), ("right", "grasp_ns")):
+        if side in spec.arms and key in scene:
+            onset = int(np.searchsorted(gt["timestamp_ns"], scene[key][0]))
+            pinch = gripper_pose_from_keypoints(lm_true[side][min(onset, len(manip) - 1)])
+            dist = [np.linalg.norm(true[m][onset, :3, 3] - pinch[:3, 3]) for m in names]
+            grasped_at[int(np.argmin(dist))] = scene[key][0]
     pinch: list[np.ndarray] = []  # the right gripper's closed positions, world
     for rows in pipeline.load_rows(rows_key):
         frames = np.arange(rows.first_frame, rows.last_frame + 1)
@@ -192,6 +200,9 @@ def score(upload: Path, task: str) -> dict[str, object]:
         script = np.full(len(t), names.index(spec.anchor_sequence[-1]))
         for name, (_, end) in pushes.items():
             script[t < end] = names.index(name)
+        for k in range(1, len(sequence)):  # a grasped anchor taken while the one before is held
+            if sequence[k] in grasped_at and sequence[k - 1] in grasped_at:
+                script[(t < grasped_at[sequence[k]]) & (script == sequence[k])] = sequence[k - 1]
         anchor_ok += (rows.anchor_index == script)[manip[frames]].tolist()
         for h in arms:
             side = HANDS.index(h)

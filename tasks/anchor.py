@@ -6,7 +6,10 @@ order (Serve Bread: the croissant; Downstack Cups: the light-blue cup, then the 
 active anchor starts at the first and moves to the next once its sub-task is over:
 - a grasped anchor's sub-task ends when the hand that held it lets go;
 - a pushed anchor's (one no hand has held) ends when it has moved `moved_m` from where its
-  sub-task found it and has stopped moving (the push is over).
+  sub-task found it and has stopped moving (the push is over);
+- any sub-task ends when a hand takes a later anchor (issue 31 item 4): the active anchor
+  moves on to it. In a bimanual task one hand may still hold the earlier one (Water Flowers'
+  left holds the spray head over the pot while the right flicks the valve handle open).
 The last anchor stays active to the end. The inputs are what latching (tasks/latching.py)
 produces in either setting, frame by frame or cycle by cycle: the object poses and who holds
 each, so the rule never looks ahead and reads the same on human data and on the robot. The
@@ -21,6 +24,8 @@ from pydantic import BaseModel, Field
 
 from schemas.task_specs import TaskSpec
 from tasks.latching import NO_HOLDER
+
+ANCHOR_VERSION = "2"  # 2: a later anchor taken by a hand ends the sub-tasks before it
 
 
 class AnchorParams(BaseModel, frozen=True):
@@ -57,9 +62,15 @@ class ActiveAnchor:
         self._held |= held
         released = self._held and not held
         pushed = not self._held and moved_m >= self.params.moved_m and step_m < self.params.still_m
-        if (released or pushed) and self._step + 1 < len(self.sequence):
+        taken = [k for k in range(self._step + 1, len(self.sequence))
+                 if holder[self.sequence[k]] != NO_HOLDER]  # fmt: skip
+        step = self._step
+        if taken:
+            self._step = taken[-1]
+        elif (released or pushed) and self._step + 1 < len(self.sequence):
             self._step += 1
-            self._held = False
+        if self._step != step:
+            self._held = bool(taken)  # a taken anchor is held from the start of its sub-task
             self._start = self._last = np.asarray(T_objects[self.index, :3, 3], dtype=np.float64)
         return self.index
 

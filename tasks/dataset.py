@@ -20,7 +20,7 @@ from schemas.constants import HANDS, LEFT, MAX_OBJECTS, NUM_TRACE_KEYPOINTS, POS
 from schemas.errors import StageError
 from schemas.geometry import invert_T, pose9_from_T
 from schemas.task_specs import TaskSpec
-from tasks.anchor import active_anchors
+from tasks.anchor import ANCHOR_VERSION, active_anchors
 from tasks.decode import FrameArrays, PinholeCamera
 from tasks.latching import LATCHING_VERSION, LatchParams, latch_objects
 from tasks.retarget import RetargetResult
@@ -33,7 +33,7 @@ from tasks.tokens import (
     to_ref,
 )
 
-ROWS_VERSION = f"2.tokens{TOKENS_VERSION}.latching{LATCHING_VERSION}"
+ROWS_VERSION = f"2.tokens{TOKENS_VERSION}.latching{LATCHING_VERSION}.anchor{ANCHOR_VERSION}"
 
 
 class RowParams(BaseModel, frozen=True):

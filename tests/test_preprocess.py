@@ -206,6 +206,8 @@ def test_moving_the_whole_recording_leaves_every_row_unchanged(seed):
 
 def test_rows_of_a_single_arm_task_mask_the_unused_arm_and_latch_the_anchor():
     arrays, camera, gripper, objects = _rows_inputs(np.random.default_rng(0))
+    # The gripper jitters 1 cm a frame; at the onset it rests (latching's rest rule).
+    gripper.T_world_ee[40 // 3, 1, :3, 3] = gripper.T_world_ee[40 // 3 - 1, 1, :3, 3]
     rows = _rows(arrays, camera, gripper, objects)
     assert rows.length == 33
     assert not rows.action_mask[:, :10].any() and rows.action_mask[:, 10:].all()  # right only

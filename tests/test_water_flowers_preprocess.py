@@ -22,6 +22,7 @@ from schemas.geometry import invert_T, make_T, rotation_angle, transform_points
 from schemas.task_specs import WATER_FLOWERS
 from sim_eval.tasks import get_task
 from sim_eval.tasks import water_flowers as wf
+from tasks.anchor import active_anchors
 from tasks.dataset import used_hands
 from tasks.latching import latch_objects
 from tasks.retarget import gripper_pose_from_keypoints, retarget_hands
@@ -62,6 +63,18 @@ def test_each_hand_latches_its_own_part(seed):
     assert (latched.holder[:, pot] == -1).all()
     assert not (latched.holder == RIGHT)[:, head].any()
     assert not (latched.holder == LEFT)[:, handle].any()
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_active_anchor_moves_to_the_handle_when_the_right_takes_it(seed):
+    """The left still holds the head when the right takes the handle: the handle's sub-task
+    begins there (tasks/anchor.py), not when the left lets go at the end."""
+    latched = _clean_latch(seed)[2]
+    head, handle = NAMES.index(wf.HEAD), NAMES.index(wf.HANDLE)
+    anchors = active_anchors(WATER_FLOWERS, latched.T_ref_objects, latched.holder)
+    taken = int(np.argmax(latched.holder[:, handle] == RIGHT))
+    assert (latched.holder[taken, head] == LEFT) and taken > 0
+    assert (anchors[:taken] == head).all() and (anchors[taken:] == handle).all()
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
