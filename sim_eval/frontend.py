@@ -98,7 +98,12 @@ class FrontendParams(BaseModel):
     arm_dilation_px: int = Field(2, ge=0)
     # The training images' look (tasks/visual.py): the same renderer and inpainting settings.
     visual: VisualParams = Field(default_factory=VisualParams)
-    latch: LatchParams = Field(default_factory=LatchParams)
+    # The robot's gripper closes where the controller's close gate lets it, at rest or at the
+    # plan's close pose (sim_eval/controller.py), so its close is the grasp and the part is
+    # attached at the onset: any step passes the rest rule, which is for human hands that read
+    # as closed while still reaching (tasks/latching.py). With the rest rule on the robot, the
+    # 45-episode main-job policy dropped the croissant on seed 3 of 0-4 (docs/results.md).
+    latch: LatchParams = Field(default_factory=lambda: LatchParams(rest_step_m=1.0))
     anchor: AnchorParams = Field(default_factory=AnchorParams)
 
 
