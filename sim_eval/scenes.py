@@ -230,6 +230,23 @@ def add_texture(spec: mujoco.MjSpec, name: str, data: bytes, size: int, repeat: 
     return name
 
 
+@cache
+def mottled_texture(rgb: tuple[float, float, float], seed: int, size: int = 64) -> bytes:
+    """A part's colour with a faint mottle: corners for point tracking, inside its HSV hint."""
+    rng = np.random.default_rng(seed)
+    shade = 0.88 + 0.12 * value_noise(rng, size, (4, 24))
+    img = shade[..., None] * np.array(rgb, np.float32)
+    return (np.clip(img, 0, 1) * 255).astype(np.uint8).tobytes()
+
+
+def add_box(body: mujoco.MjsBody, name: str, half, pos, mass: float = 1.0, **look) -> None:
+    """A box geom of half extents `half` at `pos` in `body`'s frame."""
+    body.add_geom(
+        name=name, type=mujoco.mjtGeom.mjGEOM_BOX, size=list(half), pos=list(pos), mass=mass,
+        **look,
+    )  # fmt: skip
+
+
 # --- Scene spec -------------------------------------------------------------------------------
 
 

@@ -11,6 +11,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Protocol
 
+import numpy as np
+
+from schemas.constants import HANDS
+
 if TYPE_CHECKING:
     from sim_eval.env import RobotEnv
 
@@ -35,3 +39,21 @@ class SuccessCheck(Protocol):
     def finish(self) -> Outcome:
         """The outcome at the time limit, when `step` has not decided one."""
         ...
+
+
+def gripper_holds(env: RobotEnv, side: str, obj: str) -> bool:
+    """Arm `side` is commanded closed and both of its fingers touch object `obj`: a grasp
+    that holds, as opposed to one finger resting on the part."""
+    model, d = env.model, env.data
+    geoms = set(env.robot.object_geoms[obj].tolist())
+    fingers = {
+        f: set(np.nonzero(model.geom_bodyid == model.body(f"{side}_carriage_{f}").id)[0].tolist())
+        for f in ("left", "right")
+    }
+    touching = set()
+    for c in d.contact[: d.ncon]:
+        g1, g2 = int(c.geom1), int(c.geom2)
+        other = g2 if g1 in geoms else g1 if g2 in geoms else None
+        if other is not None:
+            touching |= {f for f, ids in fingers.items() if other in ids}
+    return bool(env.gripper_closed[HANDS.index(side)]) and len(touching) == 2

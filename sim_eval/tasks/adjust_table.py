@@ -20,14 +20,12 @@ hand on the circle).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import cache
 
 import mujoco
 import numpy as np
 from pydantic import BaseModel, Field
 from scipy.spatial.transform import Rotation
 
-from schemas.constants import HANDS
 from schemas.geometry import make_T
 from schemas.task_specs import ADJUST_TABLE
 from sim_eval.articulation import ArticulatedJoint, add_joint
@@ -51,12 +49,13 @@ from sim_eval.scenes import (
     ObjectLayout,
     SceneCondition,
     SceneLayout,
+    add_box,
     add_texture,
+    mottled_texture,
     quat_wxyz,
     uniform,
-    value_noise,
 )
-from sim_eval.success import Outcome
+from sim_eval.success import Outcome, gripper_holds
 from sim_eval.task import SimTask
 
 HANDLE = "crank_handle"  # the object entity: the crank's arm and handle, one body
@@ -166,22 +165,6 @@ def crank_hub(layout: SceneLayout) -> np.ndarray:
 # --- Scene objects ----------------------------------------------------------------------------
 
 
-@cache
-def _texture(rgb: tuple[float, float, float], seed: int, size: int = 64) -> bytes:
-    """A colour with a faint mottle: corners for point tracking, inside its HSV hint."""
-    rng = np.random.default_rng(seed)
-    shade = 0.88 + 0.12 * value_noise(rng, size, (4, 24))
-    img = shade[..., None] * np.array(rgb, np.float32)
-    return (np.clip(img, 0, 1) * 255).astype(np.uint8).tobytes()
-
-
-def _box(body: mujoco.MjsBody, name: str, half: tuple, pos: tuple, mass: float, **look) -> None:
-    body.add_geom(
-        name=name, type=mujoco.mjtGeom.mjGEOM_BOX, size=list(half), pos=list(pos), mass=mass,
-        **look,
-    )  # fmt: skip
-
-
 def add_objects(spec: mujoco.MjSpec, layout: SceneLayout) -> None:
     """The lift table: the fixed frame (foot, column, gearbox, hub), the wooden top on its
     slide, and the crank (arm and handle, one body on the hinge, frame at the handle's centre)."""
@@ -194,10 +177,12 @@ def add_objects(spec: mujoco.MjSpec, layout: SceneLayout) -> None:
     steel = {"rgba": [*STEEL_RGB, 1.0]}
     frame = spec.worldbody.add_body(name=FRAME)
     half_h = (col_top - table_h) / 2
-    _box(frame, f"{FRAME}_foot", (0.12, 0.09, 0.008), (col_x, col_y, table_h + 0.008), 2.0, **steel)
+    add_box(
+        frame, f"{FRAME}_foot", (0.12, 0.09, 0.008), (col_x, col_y, table_h + 0.008), 2.0, **steel
+    )
     column = (COLUMN_HALF_M, COLUMN_HALF_M, half_h)
-    _box(frame, f"{FRAME}_column", column, (col_x, col_y, table_h + half_h), 2.0, **steel)
-    _box(frame, f"{FRAME}_gearbox", (gx / 2, gy / 2, gz / 2), (hub[0], face_y + gy / 2, hub[2]),
+    add_box(frame, f"{FRAME}_column", column, (col_x, col_y, table_h + half_h), 2.0, **steel)
+    add_box(frame, f"{FRAME}_gearbox", (gx / 2, gy / 2, gz / 2), (hub[0], face_y + gy / 2, hub[2]),
          0.5, **steel)  # fmt: skip
     frame.add_geom(
         name=f"{FRAME}_hub", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
@@ -209,11 +194,11 @@ def add_objects(spec: mujoco.MjSpec, layout: SceneLayout) -> None:
     T_top = make_T(np.eye(3), np.array([col_x, face_y + TOP_SIZE_M[1] / 2, col_top + 0.03]))
     top = spec.worldbody.add_body(name=TOP, pos=T_top[:3, 3], gravcomp=1.0)
     add_joint(top, lift, T_top)
-    wood = add_texture(spec, TOP, _texture(WOOD_RGB, layout.texture_seed), 64, 3.0)
+    wood = add_texture(spec, TOP, mottled_texture(WOOD_RGB, layout.texture_seed), 64, 3.0)
     tx, ty, tz = TOP_SIZE_M
-    _box(top, f"{TOP}_board", (tx / 2, ty / 2, tz / 2), (0.0, 0.0, 0.0), 1.0, material=wood)
+    add_box(top, f"{TOP}_board", (tx / 2, ty / 2, tz / 2), (0.0, 0.0, 0.0), 1.0, material=wood)
     inner = (COLUMN_HALF_M - 0.006, COLUMN_HALF_M - 0.006, 0.05)
-    _box(top, f"{TOP}_inner", inner, (0.0, col_y - T_top[1, 3], -0.05), 0.2, **steel)
+    add_box(top, f"{TOP}_inner", inner, (0.0, col_y - T_top[1, 3], -0.05), 0.2, **steel)
     # The telescoping column slides, and the crank turns, through the fixed frame.
     for moving in (TOP, HANDLE):
         spec.add_exclude(bodyname1=FRAME, bodyname2=moving)
@@ -223,9 +208,9 @@ def add_objects(spec: mujoco.MjSpec, layout: SceneLayout) -> None:
         name=HANDLE, pos=obj.T[:3, 3], quat=quat_wxyz(obj.T), gravcomp=1.0
     )
     add_joint(body, crank, obj.T)
-    red = add_texture(spec, HANDLE, _texture(HANDLE_RGB, layout.texture_seed + 1), 64, 2.0)
+    red = add_texture(spec, HANDLE, mottled_texture(HANDLE_RGB, layout.texture_seed + 1), 64, 2.0)
     arm_y = HANDLE_LENGTH_M / 2 + ARM_THICKNESS_M / 2  # the arm behind the handle (+y)
-    _box(body, f"{HANDLE}_arm", (CRANK_RADIUS_M / 2 + 0.012, ARM_THICKNESS_M / 2, 0.012),
+    add_box(body, f"{HANDLE}_arm", (CRANK_RADIUS_M / 2 + 0.012, ARM_THICKNESS_M / 2, 0.012),
          (-CRANK_RADIUS_M / 2, arm_y, 0.0), 0.05, material=red)  # fmt: skip
     body.add_geom(
         name=f"{HANDLE}_grip", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
@@ -446,21 +431,9 @@ class CrankSnapshot:
 
 def crank_snapshot(env: RobotEnv) -> CrankSnapshot:
     """The crank's angle and whether the task arm holds the handle, in the current state."""
-    model, d = env.model, env.data
     side = env.task_spec.arms[0]
-    handle = set(env.robot.object_geoms[HANDLE].tolist())
-    fingers = {
-        f: set(np.nonzero(model.geom_bodyid == model.body(f"{side}_carriage_{f}").id)[0].tolist())
-        for f in ("left", "right")
-    }
-    touching = set()
-    for c in d.contact[: d.ncon]:
-        g1, g2 = int(c.geom1), int(c.geom2)
-        other = g2 if g1 in handle else g1 if g2 in handle else None
-        if other is not None:
-            touching |= {f for f, geoms in fingers.items() if other in geoms}
-    closed = bool(env.gripper_closed[HANDS.index(side)])
-    return CrankSnapshot(float(d.time), env.joint_positions()[CRANK], closed and len(touching) == 2)
+    holds = gripper_holds(env, side, HANDLE)
+    return CrankSnapshot(float(env.data.time), env.joint_positions()[CRANK], holds)
 
 
 class AdjustTableParams(BaseModel):

@@ -24,7 +24,6 @@ log, never the policy's inputs. Water is not drawn: the check does not depend on
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import cache
 
 import mujoco
 import numpy as np
@@ -55,12 +54,13 @@ from sim_eval.scenes import (
     ObjectLayout,
     SceneCondition,
     SceneLayout,
+    add_box,
     add_texture,
+    mottled_texture,
     quat_wxyz,
     uniform,
-    value_noise,
 )
-from sim_eval.success import Outcome
+from sim_eval.success import Outcome, gripper_holds
 from sim_eval.task import SimTask
 
 HEAD = "spray_head"
@@ -274,22 +274,6 @@ def counter_height(layout: SceneLayout) -> float:
 # --- Scene objects ----------------------------------------------------------------------------
 
 
-@cache
-def _texture(rgb: tuple[float, float, float], seed: int, size: int = 64) -> bytes:
-    """A colour with a faint mottle: corners for point tracking, inside its HSV hint."""
-    rng = np.random.default_rng(seed)
-    shade = 0.88 + 0.12 * value_noise(rng, size, (4, 24))
-    img = shade[..., None] * np.array(rgb, np.float32)
-    return (np.clip(img, 0, 1) * 255).astype(np.uint8).tobytes()
-
-
-def _box(body: mujoco.MjsBody, name: str, half, pos, mass: float = 1.0, **look) -> None:
-    body.add_geom(
-        name=name, type=mujoco.mjtGeom.mjGEOM_BOX, size=list(half), pos=list(pos), mass=mass,
-        **look,
-    )  # fmt: skip
-
-
 def _cylinder(body: mujoco.MjsBody, name: str, radius: float, half: float, pos, **kw) -> None:
     body.add_geom(
         name=name, type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[radius, half, 0], pos=list(pos),
@@ -303,7 +287,9 @@ def _add_sink(spec: mujoco.MjSpec, layout: SceneLayout) -> None:
     sx, sy = SINK_HALF_M
     body = spec.worldbody.add_body(name=SINK)
     stone = {
-        "material": add_texture(spec, SINK, _texture(COUNTER_RGB, layout.texture_seed), 64, 4.0)
+        "material": add_texture(
+            spec, SINK, mottled_texture(COUNTER_RGB, layout.texture_seed), 64, 4.0
+        )
     }
     zc, hz = h + SINK_DEPTH_M / 2, SINK_DEPTH_M / 2
     outer_x = sx + COUNTER_SIDE_M
@@ -311,15 +297,15 @@ def _add_sink(spec: mujoco.MjSpec, layout: SceneLayout) -> None:
         ("front", (outer_x, COUNTER_RIM_M / 2, hz), -(sy + COUNTER_RIM_M / 2)),
         ("back", (outer_x, COUNTER_RIM_M / 2, hz), sy + COUNTER_RIM_M / 2),
     ):
-        _box(body, f"{SINK}_counter_{name}", half, (c[0], c[1] + dy, zc), **stone)
+        add_box(body, f"{SINK}_counter_{name}", half, (c[0], c[1] + dy, zc), **stone)
     for name, sign in (("left", -1), ("right", 1)):
         half, x = (COUNTER_SIDE_M / 2, sy, hz), c[0] + sign * (sx + COUNTER_SIDE_M / 2)
-        _box(body, f"{SINK}_counter_{name}", half, (x, c[1], zc), **stone)
+        add_box(body, f"{SINK}_counter_{name}", half, (x, c[1], zc), **stone)
     steel = {"rgba": [*STEEL_RGB, 1.0]}
-    _box(body, f"{SINK}_floor", (sx, sy, SINK_FLOOR_M / 2), (c[0], c[1], h + SINK_FLOOR_M / 2),
+    add_box(body, f"{SINK}_floor", (sx, sy, SINK_FLOOR_M / 2), (c[0], c[1], h + SINK_FLOOR_M / 2),
          **steel)  # fmt: skip
     wall_y = c[1] + sy + COUNTER_RIM_M
-    _box(body, f"{SINK}_splash", (outer_x, 0.01, SPLASH_HEIGHT_M / 2),
+    add_box(body, f"{SINK}_splash", (outer_x, 0.01, SPLASH_HEIGHT_M / 2),
          (c[0], wall_y + 0.01, h + SINK_DEPTH_M + SPLASH_HEIGHT_M / 2),
          rgba=[*SPLASH_RGB, 1.0])  # fmt: skip
 
@@ -331,7 +317,9 @@ def _add_faucet(spec: mujoco.MjSpec, layout: SceneLayout) -> None:
     steel = {"rgba": [*STEEL_RGB, 1.0]}
     hub, pivot = np.asarray(f.hub), np.asarray(f.pivot)
     base = spec.worldbody.add_body(name=FAUCET)
-    _box(base, f"{FAUCET}_plate", (0.03, 0.01, 0.045), (hub[0], f.wall_y - 0.01, hub[2]), **steel)
+    add_box(
+        base, f"{FAUCET}_plate", (0.03, 0.01, 0.045), (hub[0], f.wall_y - 0.01, hub[2]), **steel
+    )
     _cylinder(base, f"{FAUCET}_valve", 0.016, 0.012, (pivot[0], f.wall_y - 0.012, pivot[2]),
               quat=[np.sqrt(0.5), np.sqrt(0.5), 0, 0], **steel)  # fmt: skip
 
@@ -342,7 +330,9 @@ def _add_faucet(spec: mujoco.MjSpec, layout: SceneLayout) -> None:
     add_joint(spout, swivel, T_spout)
     length = hub[1] - sink_centre(layout)[1]
     _cylinder(spout, f"{SPOUT}_hub", 0.018, 0.03, (0, 0, 0), mass=0.2, **steel)
-    _box(spout, f"{SPOUT}_arm", (0.012, length / 2, 0.012), (0, -length / 2, 0), mass=0.2, **steel)
+    add_box(
+        spout, f"{SPOUT}_arm", (0.012, length / 2, 0.012), (0, -length / 2, 0), mass=0.2, **steel
+    )
     socket_half = (hub[2] - (layout.table_height_m + SOCKET_BOTTOM_M)) / 2
     _cylinder(spout, f"{SPOUT}_socket", SOCKET_RADIUS_M, socket_half,
               (0, -length, -socket_half), mass=0.1, **steel)  # fmt: skip
@@ -354,7 +344,7 @@ def _add_faucet(spec: mujoco.MjSpec, layout: SceneLayout) -> None:
     head = spout.add_body(name=HEAD, pos=T_rel[:3, 3], quat=quat_wxyz(T_rel), gravcomp=1.0)
     for name in HEAD_JOINTS:  # in declaration order: the pull nearest the spout
         add_joint(head, layout.joint(name), obj.T)
-    teal = add_texture(spec, HEAD, _texture(HEAD_RGB, seed + 1), 64, 2.0)
+    teal = add_texture(spec, HEAD, mottled_texture(HEAD_RGB, seed + 1), 64, 2.0)
     grip = {"friction": [1.0, 0.01, 0.001], "condim": 4}
     _cylinder(head, f"{HEAD}_body", HEAD_RADIUS_M, HEAD_HALF_LENGTH_M, (0, 0, 0),
               material=teal, mass=0.12, **grip)  # fmt: skip
@@ -366,9 +356,9 @@ def _add_faucet(spec: mujoco.MjSpec, layout: SceneLayout) -> None:
     lever = spec.worldbody.add_body(name=HANDLE, pos=obj.T[:3, 3], quat=quat_wxyz(obj.T),
                                     gravcomp=1.0)  # fmt: skip
     add_joint(lever, layout.joint(VALVE), obj.T)
-    red = add_texture(spec, HANDLE, _texture(HANDLE_RGB, seed + 2), 64, 2.0)
+    red = add_texture(spec, HANDLE, mottled_texture(HANDLE_RGB, seed + 2), 64, 2.0)
     half = (LEVER_HALF_M[0], LEVER_LENGTH_M / 2 - 0.006, LEVER_HALF_M[1])
-    _box(lever, f"{HANDLE}_lever", half, (0, -0.006, 0), mass=0.03, material=red, **grip)
+    add_box(lever, f"{HANDLE}_lever", half, (0, -0.006, 0), mass=0.03, material=red, **grip)
     spec.add_exclude(bodyname1=FAUCET, bodyname2=HANDLE)
 
 
@@ -378,7 +368,7 @@ def _add_pot(spec: mujoco.MjSpec, layout: SceneLayout) -> None:
     obj = layout.object(POT)
     body = spec.worldbody.add_body(name=POT, pos=obj.T[:3, 3], quat=quat_wxyz(obj.T))
     body.add_freejoint(name=f"{POT}_joint")
-    clay = add_texture(spec, POT, _texture(POT_RGB, layout.texture_seed + 3), 64, 2.0)
+    clay = add_texture(spec, POT, mottled_texture(POT_RGB, layout.texture_seed + 3), 64, 2.0)
     _cylinder(body, f"{POT}_body", POT_RADIUS_M, POT_HEIGHT_M / 2, (0, 0, 0), material=clay,
               mass=0.6)  # fmt: skip
     drawn = {"contype": 0, "conaffinity": 0, "mass": 0.0}
@@ -785,23 +775,6 @@ class WaterSnapshot:
     valve_rad: float  # the handle's angle (positive: its tip to the right)
 
 
-def holding(env: RobotEnv, side: str, obj: str) -> bool:
-    """Arm `side` is commanded closed and both of its fingers touch the object."""
-    model, d = env.model, env.data
-    geoms = set(env.robot.object_geoms[obj].tolist())
-    fingers = {
-        f: set(np.nonzero(model.geom_bodyid == model.body(f"{side}_carriage_{f}").id)[0].tolist())
-        for f in ("left", "right")
-    }
-    touching = set()
-    for c in d.contact[: d.ncon]:
-        g1, g2 = int(c.geom1), int(c.geom2)
-        other = g2 if g1 in geoms else g1 if g2 in geoms else None
-        if other is not None:
-            touching |= {f for f, ids in fingers.items() if other in ids}
-    return bool(env.gripper_closed[HANDS.index(side)]) and len(touching) == 2
-
-
 def water_snapshot(env: RobotEnv) -> WaterSnapshot:
     """The check's measurements in the current state (true poses and joints: privileged)."""
     poses, q = env.object_poses_world(), env.joint_positions()
@@ -810,8 +783,8 @@ def water_snapshot(env: RobotEnv) -> WaterSnapshot:
     rim = T_pot[:3, :3] @ np.array([0.0, 0.0, POT_HEIGHT_M / 2]) + T_pot[:3, 3]
     return WaterSnapshot(
         time_s=float(env.data.time),
-        left_holding=holding(env, "left", HEAD),
-        right_holding=holding(env, "right", HANDLE),
+        left_holding=gripper_holds(env, "left", HEAD),
+        right_holding=gripper_holds(env, "right", HANDLE),
         pull_m=q[PULL],
         nozzle_off_axis_m=float(np.linalg.norm(nozzle[:2] - rim[:2])),
         nozzle_height_m=float(nozzle[2] - rim[2]),
